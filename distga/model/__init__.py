@@ -1,0 +1,29 @@
+"""The half-car model of the seed paper: parameters and numba kernels (SI units).
+
+Imports only numpy and numba. See ``kernels`` for the response channels and the
+two integrators, ``params`` for the constants.
+"""
+
+from . import params
+from .kernels import (
+    DIVERGENCE_LIMIT,
+    NCHAN,
+    analyse_batch,
+    assemble_mck,
+    reference_peaks,
+    reference_response,
+    road,
+    system_matrix,
+)
+
+__all__ = [
+    "DIVERGENCE_LIMIT",
+    "NCHAN",
+    "analyse_batch",
+    "assemble_mck",
+    "params",
+    "reference_peaks",
+    "reference_response",
+    "road",
+    "system_matrix",
+]

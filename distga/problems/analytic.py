@@ -1,0 +1,47 @@
+"""A cheap analytic problem with a configurable cost, for tests and scaling studies."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._analytic_kernel import analytic_batch
+from .base import Evaluation, check_designs
+
+
+class AnalyticProblem:
+    """Rippled bowl in ``n_var`` variables on [0, 10] each, one linear constraint.
+
+    Parameters
+    ----------
+    n_var : number of variables
+    work : extra arithmetic iterations per design (about 1 ns each): a cost knob
+
+    The optimum is x = 3 in every variable, f = 0; feasible where mean(x) <= 8.
+    """
+
+    n_constraints = 1
+    n_peaks = 1
+    constraint_names = ("g1_mean",)
+
+    def __init__(self, n_var: int = 8, work: int = 0) -> None:
+        if not (isinstance(n_var, int) and n_var >= 1):
+            raise ValueError(f"n_var must be an integer >= 1; got {n_var!r}")
+        if not (isinstance(work, int) and work >= 0):
+            raise ValueError(f"work must be an integer >= 0; got {work!r}")
+        self.names = tuple(f"x{i + 1}" for i in range(n_var))
+        self.lower = np.zeros(n_var)
+        self.upper = np.full(n_var, 10.0)
+        self.work = work
+
+    @property
+    def n_var(self) -> int:
+        return len(self.names)
+
+    def describe(self) -> dict:
+        return {"problem": "analytic", "n_var": self.n_var, "work": self.work}
+
+    def evaluate(self, X: np.ndarray) -> Evaluation:
+        X = check_designs(X, self.names, allow_negative=True)
+        Z = (X - self.lower) / (self.upper - self.lower)
+        f, g = analytic_batch(Z, self.work)
+        return Evaluation(f, g[:, None], f[:, None].copy(), np.zeros(len(f), dtype=bool))

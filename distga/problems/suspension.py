@@ -1,0 +1,131 @@
+"""The seed paper's suspension design problem (active or passive half-car)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..model import analyse_batch, params
+from .base import Evaluation, check_designs
+
+VARIANTS = ("active", "passive")
+CONSTRAINT_NAMES = (
+    "g1_acc",
+    "g2_front_tyre",
+    "g3_rear_tyre",
+    "g4_seat",
+    "g5_rear_space",
+    "g6_front_space",
+)
+_LIMITS = np.array(
+    [
+        params.ACC_LIMIT,
+        params.TYRE_LIMIT,
+        params.TYRE_LIMIT,
+        params.SEAT_LIMIT,
+        params.SPACE_LIMIT,
+        params.SPACE_LIMIT,
+    ]
+)
+
+
+class SuspensionProblem:
+    """Minimise the peak seat acceleration over both road profiles (MODEL.md).
+
+    Parameters
+    ----------
+    variant : ``"active"`` (8 variables, with skyhook gains cr, cf) or
+        ``"passive"`` (6 variables, cr = cf = 0)
+    dt : RK4 step [s] (the paper: 0.0025)
+    t_end : horizon T [s] (the paper: 5)
+    repeat : analyse each design this many times (a cost knob for scaling
+        studies; the result is the same)
+    bounds : optional ``{name: (lower, upper)}`` overriding Table 1
+
+    ``evaluate(X)`` returns ``objective`` f [m/s^2], ``constraints`` g1..g6
+    (g1 in m/s^2, the rest in m), ``peaks`` (n, 2) peak |q1''| per profile and
+    ``diverged``.
+    """
+
+    n_constraints = 6
+    n_peaks = 2
+    constraint_names = CONSTRAINT_NAMES
+
+    def __init__(
+        self,
+        variant: str = "active",
+        dt: float = params.DT,
+        t_end: float = params.T_END,
+        repeat: int = 1,
+        bounds: dict[str, tuple[float, float]] | None = None,
+    ) -> None:
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {', '.join(VARIANTS)}; got {variant!r}")
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds; got {dt!r}")
+        if not (isinstance(t_end, (int, float)) and math.isfinite(t_end) and t_end > 0):
+            raise ValueError(f"t_end must be a positive number of seconds; got {t_end!r}")
+        n_steps = round(t_end / dt)
+        if n_steps < 1 or abs(n_steps * dt - t_end) > 1e-9 * t_end:
+            raise ValueError(f"t_end ({t_end}) must be a whole number of steps dt ({dt})")
+        if not (isinstance(repeat, int) and repeat >= 1):
+            raise ValueError(f"repeat must be an integer >= 1; got {repeat!r}")
+        self.variant = variant
+        self.dt = float(dt)
+        self.t_end = float(t_end)
+        self.n_steps = int(n_steps)
+        self.repeat = repeat
+        self.names = params.ACTIVE_NAMES if variant == "active" else params.PASSIVE_NAMES
+        table = dict(params.TABLE1_BOUNDS)
+        for name, lu in (bounds or {}).items():
+            if name not in self.names:
+                raise ValueError(
+                    f"bounds: unknown variable {name!r}; allowed: {', '.join(self.names)}"
+                )
+            lo, hi = float(lu[0]), float(lu[1])
+            if not (0 <= lo < hi and math.isfinite(hi)):
+                raise ValueError(
+                    f"bounds.{name}: need 0 <= lower < upper, finite; got ({lo}, {hi})"
+                )
+            table[name] = (lo, hi)
+        self.lower = np.array([table[n][0] for n in self.names])
+        self.upper = np.array([table[n][1] for n in self.names])
+        self._wavelengths = np.array(params.LAMBDAS)
+
+    @property
+    def n_var(self) -> int:
+        return len(self.names)
+
+    def describe(self) -> dict:
+        """Plain-data description, stored in run logs."""
+        return {
+            "problem": "suspension",
+            "variant": self.variant,
+            "dt": self.dt,
+            "t_end": self.t_end,
+            "repeat": self.repeat,
+        }
+
+    def full_designs(self, X: np.ndarray) -> np.ndarray:
+        """(n, 8) kernel designs ``(k1, c1, k3, c3, cr, k4, c4, cf)`` from (n, n_var)."""
+        if self.variant == "active":
+            return X
+        full = np.zeros((X.shape[0], 8))
+        full[:, [0, 1, 2, 3, 5, 6]] = X
+        return full
+
+    def evaluate(self, X: np.ndarray) -> Evaluation:
+        X = check_designs(X, self.names)
+        full = self.full_designs(X)
+        for _ in range(self.repeat):
+            chans, ok = analyse_batch(full, self._wavelengths, self.dt, self.n_steps)
+        worst = chans.max(axis=1)  # (n, 6) maxima over the profiles
+        constraints = worst - _LIMITS
+        objective = worst[:, 0].copy()
+        peaks = chans[:, :, 0].copy()
+        diverged = ~ok
+        objective[diverged] = np.inf
+        constraints[diverged] = np.inf
+        peaks[diverged] = np.inf
+        return Evaluation(objective, constraints, peaks, diverged)
