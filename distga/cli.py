@@ -1,0 +1,226 @@
+"""The ``distga`` command: ``run``, ``resume``, ``info``, ``bench``.
+
+``mpiexec -n N distga run JOB.toml --out RUN.h5`` runs the GA on rank 0 and
+analyses on every rank; without mpiexec it runs in one process. Input errors
+are reported in one line (``distga: error: ...``) with exit code 2 before any
+compute; an interrupted run exits with 75 (resumable); a failure with 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import traceback
+from pathlib import Path
+
+from .config import JobError, job_from_text, load_job
+from .driver import EXIT_INTERRUPTED, Runner, summary_lines
+from .runlog import RunLogError, RunReader
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad input found before any compute: one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="distga", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a job file")
+    r.add_argument("job", help="job file (TOML)")
+    r.add_argument("--out", required=True, help="run log to write (HDF5)")
+    r.add_argument("--seed", type=int, default=None, help="override the job's seed")
+    r.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   dest="overrides", help="override a job value (repeatable)")
+    r.add_argument("--quiet", action="store_true", help="no per-generation lines")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue the run in --out")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    r.add_argument("--warm-cache", nargs="+", default=[], metavar="RUN.h5",
+                   help="start with the analyses of earlier runs of the same problem")
+    rs = sub.add_parser("resume", help="continue a run from its log")
+    rs.add_argument("run", help="run log (HDF5)")
+    rs.add_argument("--quiet", action="store_true")
+    i = sub.add_parser("info", help="summarise a run log (finished, running or killed)")
+    i.add_argument("run", nargs="+", help="run log(s)")
+    b = sub.add_parser("bench", help="kernel benchmark: analyses per second per core")
+    b.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
+    b.add_argument("--seconds", type=float, default=1.0, help="minimum seconds per figure")
+    return p
+
+
+def _check_out(path: Path, resume: bool, overwrite: bool) -> None:
+    if path.suffix == "" and path.is_dir():
+        raise UsageError(f"--out {path}: is a folder; give a file name")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise UsageError(f"--out {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise UsageError(f"--out {path}: folder {parent} is not writable")
+    if resume:
+        if not path.exists():
+            raise UsageError(f"--out {path}: no run log to resume")
+        return
+    if path.exists() and not overwrite:
+        raise UsageError(f"--out {path}: file exists; use --resume to continue it or "
+                         "--overwrite to replace it")
+
+
+def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int | None):
+    try:
+        with RunReader(out) as r:
+            stored = r.job
+    except RunLogError as e:
+        raise UsageError(f"--resume: {e}") from None
+    job = job_from_text(stored, source=f"{out} (stored job)")
+    if job_path is not None or overrides or seed is not None:
+        asked = load_job(job_path, overrides, seed) if job_path else job_from_text(
+            stored, overrides, seed)
+        diff = [f"{s}.{k}: stored {job.values[s][k]!r}, given {asked.values[s][k]!r}"
+                for s in job.values if isinstance(job.values[s], dict)
+                for k in job.values[s] if job.values[s][k] != asked.values[s][k]]
+        diff += [f"{k}: stored {job.values[k]!r}, given {asked.values[k]!r}"
+                 for k in ("seed", "name") if job.values[k] != asked.values[k]]
+        if diff:
+            raise UsageError(f"--resume {out}: the job differs from the stored one: "
+                             + "; ".join(diff))
+    return job
+
+
+def prepare_run(args) -> tuple:
+    """Validate everything a run needs; returns (job, out, resume). Raises UsageError."""
+    if args.command == "resume":
+        out = Path(args.run)
+        _check_out(out, True, False)
+        return _resume_job(out, None, [], None), out, True
+    out = Path(args.out)
+    _check_out(out, args.resume, args.overwrite)
+    if args.resume:
+        return _resume_job(out, args.job, args.overrides, args.seed), out, True
+    try:
+        job = load_job(args.job, args.overrides, args.seed)
+    except JobError as e:
+        raise UsageError(str(e)) from None
+    for w in args.warm_cache:
+        try:
+            RunReader(w).close()
+        except RunLogError as e:
+            raise UsageError(f"--warm-cache: {e}") from None
+    from .problems import make_problem
+
+    try:
+        make_problem(job.problem_spec())
+        job.ga_config()
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return job, out, False
+
+
+class StopFlag:
+    """Set by SIGTERM, SIGUSR1 or SIGINT; a second signal ends the process at once."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def __call__(self) -> bool:
+        return self.count > 0
+
+    def handler(self, signum, frame) -> None:
+        self.count += 1
+        if self.count > 1:
+            os._exit(128 + signum)
+        print(f"distga: signal {signal.Signals(signum).name}: stopping after this generation",
+              file=sys.stderr, flush=True)
+
+    def install(self) -> None:
+        for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
+            signal.signal(s, self.handler)
+
+
+def cmd_info(args) -> int:
+    code = 0
+    for path in args.run:
+        try:
+            with RunReader(path) as r:
+                import json
+
+                names = json.loads(r.attrs["names"])
+                analyses = int(r.dataset(0, "new_analyses").sum()) if r.n_islands == 1 else sum(
+                    int(r.dataset(i, "new_analyses").sum()) for i in range(r.n_islands))
+                wall = float(r.dataset(0, "wall_time").sum())
+                status = r.status
+                if status == "running" and not _writer_alive(Path(path)):
+                    status = "running (no writer: killed? resume it)"
+                print(f"{path}: seed {r.attrs['seed']}, {r.attrs['n_ranks']} rank(s), "
+                      f"{r.n_islands} population(s), MPI {r.attrs.get('mpi_library', '?')}")
+                for line in summary_lines(names, r.best(), status, r.attrs.get("stop_reason", ""),
+                                          r.generations, analyses, wall):
+                    print(line)
+        except RunLogError as e:
+            print(f"distga: error: {e}", file=sys.stderr)
+            code = EXIT_USAGE
+    return code
+
+
+def _writer_alive(path: Path) -> bool:
+    """True if some process holds the HDF5 writer's lock on ``path``."""
+    import fcntl
+
+    try:
+        with open(path, "rb") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except OSError:
+                return True
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            return False
+    except OSError:
+        return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "info":
+        return cmd_info(args)
+    if args.command == "bench":
+        from .bench import run_bench
+
+        return run_bench(args.batches, args.seconds)
+    from . import parallel
+
+    comm = parallel.world()
+    if comm is not None and comm.Get_size() > 1:
+        return parallel.main_mpi(comm, args, prepare_run, run_job, UsageError)
+    try:
+        job, out, resume = prepare_run(args)
+    except (UsageError, JobError) as e:
+        print(f"distga: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    from .evaluators import SerialEvaluator
+    from .problems import make_problem
+
+    return run_job(job, out, resume, args, SerialEvaluator(make_problem(job.problem_spec())))
+
+
+def run_job(job, out: Path, resume: bool, args, evaluator) -> int:
+    """Run on this process (rank 0); returns the exit code."""
+    stop = StopFlag()
+    stop.install()
+    evaluator.stop_requested = stop
+    runner = Runner(job, evaluator, out, quiet=args.quiet,
+                    overwrite=getattr(args, "overwrite", False), stop_requested=stop,
+                    print_fn=lambda s: print(s, flush=True),
+                    warm_logs=getattr(args, "warm_cache", []))
+    try:
+        result = runner.run(resume=resume)
+    except KeyboardInterrupt:
+        print("distga: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception:
+        traceback.print_exc()
+        return 1
+    return EXIT_INTERRUPTED if result.status == "interrupted" else 0

@@ -1,0 +1,324 @@
+"""Job files: TOML, validated against a schema before any compute.
+
+Every key has a type, a range or a set of allowed values and a default; an
+unknown section or key, a wrong type or an out-of-range value is a
+``JobError`` that names the key and what is allowed. ``--set section.key=value``
+overrides are parsed as TOML values and validated the same way. ``job_text``
+writes the resolved job back as TOML (the text stored in every run log).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .cache import SCOPES
+from .ga import SELECTIONS, FitnessConfig, GAConfig
+from .problems.suspension import VARIANTS
+
+
+class JobError(ValueError):
+    """An invalid job file or override."""
+
+
+@dataclass(frozen=True)
+class Key:
+    kind: type  # int, float, bool, str, list (of numbers, for edges / bounds)
+    default: Any
+    allowed: str  # human-readable range, shown in errors
+    check: Any = None  # callable(value) -> bool, or a tuple of allowed values
+
+
+def _between(lo, hi, lo_open=False, hi_open=False):
+    def ok(v):
+        return (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+
+    return ok
+
+
+_POS = _between(0, math.inf, lo_open=True, hi_open=True)
+TOPOLOGIES = ("ring", "fully_connected", "random", "edges")
+EMIGRANTS = ("best", "random")
+REPLACEMENTS = ("worst", "random", "if_better")
+ISLAND_CACHES = ("shared", "island")
+ISLAND_STOPS = ("any", "all")
+PROBLEM_KINDS = ("suspension", "analytic")
+CHUNKING = ("dynamic", "static")
+
+SCHEMA: dict[str, dict[str, Key]] = {
+    "problem": {
+        "kind": Key(str, "suspension", "suspension or analytic", PROBLEM_KINDS),
+        "variant": Key(str, "active", "active or passive", VARIANTS),
+        "dt": Key(float, 0.0025, "a step > 0 [s]", _POS),
+        "t_end": Key(float, 5.0, "a horizon > 0 [s], a whole number of steps", _POS),
+        "repeat": Key(int, 1, "an integer >= 1", _between(1, math.inf)),
+        "n_var": Key(int, 8, "an integer >= 1 (analytic problem)", _between(1, 1000)),
+        "work": Key(int, 0, "an integer >= 0 (analytic problem cost)", _between(0, math.inf)),
+        "bounds": Key(dict, {}, "a table {variable = [lower, upper]}"),
+    },
+    "ga": {
+        "population": Key(int, 100, "an integer >= 2", _between(2, 10**7)),
+        "bits_per_variable": Key(int, 6, "an integer in 1..30", _between(1, 30)),
+        "gray": Key(bool, False, "true or false"),
+        "selection": Key(str, "rank", " or ".join(SELECTIONS), SELECTIONS),
+        "rank_pressure": Key(float, 2.0, "in [1, 2]", _between(1, 2)),
+        "tournament_size": Key(int, 2, "an integer >= 1", _between(1, 10**6)),
+        "crossover_probability": Key(float, 1.0, "in [0, 1]", _between(0, 1)),
+        "mutation_probability": Key(float, 0.002, "in [0, 1]", _between(0, 1)),
+        "elitism": Key(int, 0, "an integer in 0..population-1", _between(0, 10**7)),
+        "stop_share": Key(float, 0.3, "in (0, 1]", _between(0, 1, lo_open=True)),
+        "max_generations": Key(int, 500, "an integer >= 1", _between(1, 10**9)),
+        "target_objective": Key(float, None, "a finite number (omit for none)", math.isfinite),
+    },
+    "fitness": {
+        "fmax": Key(float, 1000.0, "a finite number", math.isfinite),
+        "alpha": Key(float, 100.0, "a finite number >= 0", _between(0, math.inf, hi_open=True)),
+        "eta": Key(float, 10000.0, "a finite number >= 0", _between(0, math.inf, hi_open=True)),
+    },
+    "cache": {
+        "scope": Key(str, "run", " or ".join(SCOPES), SCOPES),
+    },
+    "parallel": {
+        "master_share": Key(float, 1.0, "in [0, 1]: the master's share of a worker's load",
+                            _between(0, 1)),
+        "chunking": Key(str, "dynamic", " or ".join(CHUNKING), CHUNKING),
+    },
+    "islands": {
+        "count": Key(int, 1, "an integer >= 1", _between(1, 10**4)),
+        "migration_interval": Key(int, 5, "an integer >= 1 (generations)", _between(1, 10**9)),
+        "migrants": Key(int, 2, "an integer >= 0", _between(0, 10**6)),
+        "topology": Key(str, "ring", " or ".join(TOPOLOGIES), TOPOLOGIES),
+        "edges": Key(list, [], "a list of [source, target] island pairs (topology = edges)"),
+        "emigrants": Key(str, "best", " or ".join(EMIGRANTS), EMIGRANTS),
+        "replacement": Key(str, "worst", " or ".join(REPLACEMENTS), REPLACEMENTS),
+        "cache": Key(str, "shared", " or ".join(ISLAND_CACHES), ISLAND_CACHES),
+        "stop": Key(str, "all", "any (all stop when one converges) or all", ISLAND_STOPS),
+    },
+}
+TOP_LEVEL = {"seed": Key(int, 0, "an integer >= 0", _between(0, 2**63 - 1)), "name": Key(str, "", "a string")}
+
+
+@dataclass(frozen=True)
+class Job:
+    """A validated job: the resolved values of every key."""
+
+    values: dict[str, Any]
+
+    @property
+    def seed(self) -> int:
+        return self.values["seed"]
+
+    def section(self, name: str) -> dict[str, Any]:
+        return self.values[name]
+
+    def problem_spec(self) -> dict:
+        p = self.values["problem"]
+        if p["kind"] == "analytic":
+            return {"problem": "analytic", "n_var": p["n_var"], "work": p["work"]}
+        spec = {"problem": "suspension", "variant": p["variant"], "dt": p["dt"],
+                "t_end": p["t_end"], "repeat": p["repeat"]}
+        if p["bounds"]:
+            spec["bounds"] = {k: tuple(v) for k, v in p["bounds"].items()}
+        return spec
+
+    def ga_config(self) -> GAConfig:
+        return GAConfig(**self.values["ga"])
+
+    def fitness_config(self) -> FitnessConfig:
+        return FitnessConfig(**self.values["fitness"])
+
+    def text(self) -> str:
+        return job_text(self.values)
+
+
+def _typename(kind: type) -> str:
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string",
+            list: "a list", dict: "a table"}[kind]
+
+
+def _coerce(where: str, key: Key, value: Any) -> Any:
+    if key.kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    ok_type = isinstance(value, key.kind) and not (key.kind is int and isinstance(value, bool))
+    if not ok_type:
+        raise JobError(f"{where}: expected {_typename(key.kind)} ({key.allowed}); "
+                       f"got {value!r}")
+    if isinstance(key.check, tuple):
+        if value not in key.check:
+            raise JobError(f"{where}: {value!r} is not allowed; allowed: {', '.join(key.check)}")
+    elif key.check is not None and not key.check(value):
+        raise JobError(f"{where}: {value!r} is out of range; allowed: {key.allowed}")
+    return value
+
+
+def _check_bounds(bounds: dict) -> dict:
+    out = {}
+    for name, lu in bounds.items():
+        where = f"problem.bounds.{name}"
+        if (not isinstance(lu, list) or len(lu) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in lu)):
+            raise JobError(f"{where}: expected [lower, upper] (two numbers); got {lu!r}")
+        lo, hi = float(lu[0]), float(lu[1])
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+            raise JobError(f"{where}: need 0 <= lower < upper, both finite; got [{lo}, {hi}]")
+        out[name] = [lo, hi]
+    return out
+
+
+def validate(raw: dict) -> Job:
+    """Check a parsed TOML document against ``SCHEMA``; fill defaults."""
+    values: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k in TOP_LEVEL:
+            continue
+        if k not in SCHEMA:
+            allowed = ", ".join(list(TOP_LEVEL) + [f"[{s}]" for s in SCHEMA])
+            raise JobError(f"unknown {'section' if isinstance(v, dict) else 'key'} {k!r}; "
+                           f"allowed: {allowed}")
+        if not isinstance(v, dict):
+            raise JobError(f"{k}: expected a table [{k}]; got {v!r}")
+    for k, key in TOP_LEVEL.items():
+        values[k] = _coerce(k, key, raw[k]) if k in raw else key.default
+    for section, keys in SCHEMA.items():
+        given = raw.get(section, {})
+        for k in given:
+            if k not in keys:
+                raise JobError(f"[{section}]: unknown key {k!r}; allowed: {', '.join(keys)}")
+        out = {}
+        for k, key in keys.items():
+            if k in given:
+                out[k] = _coerce(f"{section}.{k}", key, given[k])
+            else:
+                out[k] = key.default
+        values[section] = out
+    values["problem"]["bounds"] = _check_bounds(values["problem"]["bounds"])
+    _cross_checks(values)
+    return Job(values)
+
+
+def _cross_checks(v: dict) -> None:
+    ga, prob, isl = v["ga"], v["problem"], v["islands"]
+    if ga["elitism"] >= ga["population"]:
+        raise JobError(f"ga.elitism: {ga['elitism']} is out of range; allowed: an integer in "
+                       f"0..{ga['population'] - 1} (below ga.population)")
+    if prob["kind"] == "suspension":
+        n = round(prob["t_end"] / prob["dt"])
+        if n < 1 or abs(n * prob["dt"] - prob["t_end"]) > 1e-9 * prob["t_end"]:
+            raise JobError(f"problem.t_end: {prob['t_end']} is not a whole number of steps "
+                           f"problem.dt = {prob['dt']}")
+        from .model.params import ACTIVE_NAMES, PASSIVE_NAMES
+
+        names = ACTIVE_NAMES if prob["variant"] == "active" else PASSIVE_NAMES
+        for name in prob["bounds"]:
+            if name not in names:
+                raise JobError(f"problem.bounds.{name}: unknown variable for the "
+                               f"{prob['variant']} variant; allowed: {', '.join(names)}")
+    elif prob["bounds"]:
+        raise JobError("problem.bounds: only the suspension problem takes bounds")
+    if isl["migrants"] > ga["population"]:
+        raise JobError(f"islands.migrants: {isl['migrants']} is out of range; allowed: "
+                       f"0..{ga['population']} (at most ga.population)")
+    if isl["topology"] == "edges":
+        edges = isl["edges"]
+        for e in edges:
+            if (not isinstance(e, list) or len(e) != 2
+                    or not all(isinstance(i, int) and 0 <= i < isl["count"] for i in e)):
+                raise JobError(f"islands.edges: each edge must be [source, target] with islands "
+                               f"0..{isl['count'] - 1}; got {e!r}")
+    elif isl["edges"]:
+        raise JobError("islands.edges: only used with islands.topology = \"edges\"")
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``section.key=value`` -> (section, key, value); value parsed as TOML, else a string."""
+    if "=" not in text:
+        raise JobError(f"--set {text!r}: expected section.key=value")
+    path, _, value = text.partition("=")
+    path = path.strip()
+    parts = path.split(".")
+    if len(parts) == 1 and parts[0] in TOP_LEVEL:
+        section, key = "", parts[0]
+    elif len(parts) >= 2:
+        section, key = parts[0], ".".join(parts[1:])
+    else:
+        raise JobError(f"--set {text!r}: expected section.key=value, e.g. ga.population=50")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    return section, key, parsed
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    for text in overrides:
+        section, key, value = parse_override(text)
+        if not section:
+            raw[key] = value
+            continue
+        if "." in key:  # problem.bounds.k1=[..]
+            sub, _, leaf = key.partition(".")
+            raw.setdefault(section, {})
+            raw[section][sub] = dict(raw[section].get(sub, {}))
+            raw[section][sub][leaf] = value
+        else:
+            raw.setdefault(section, {})[key] = value
+    return raw
+
+
+def load_job(path: str | Path, overrides: list[str] | None = None,
+             seed: int | None = None) -> Job:
+    """Read, override and validate a job file."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise JobError(f"{p}: job file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise JobError(f"{p}: cannot read job file ({e})") from None
+    return job_from_text(text, overrides, seed, source=str(p))
+
+
+def job_from_text(text: str, overrides: list[str] | None = None, seed: int | None = None,
+                  source: str = "job") -> Job:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise JobError(f"{source}: invalid TOML ({e})") from None
+    raw = apply_overrides(raw, overrides or [])
+    if seed is not None:
+        raw["seed"] = seed
+    return validate(raw)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(v)
+
+
+def job_text(values: dict) -> str:
+    """The resolved job as TOML (every key, defaults included)."""
+    lines = [f"{k} = {_toml_value(values[k])}" for k in TOP_LEVEL]
+    for section in SCHEMA:
+        lines.append(f"\n[{section}]")
+        sub = []
+        for k, v in values[section].items():
+            if isinstance(v, dict):
+                sub.append((k, v))
+            elif v is not None:
+                lines.append(f"{k} = {_toml_value(v)}")
+        for k, table in sub:
+            if table:
+                lines.append(f"\n[{section}.{k}]")
+                lines += [f"{n} = {_toml_value(x)}" for n, x in table.items()]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,186 @@
+"""The generational GA of the seed paper as a pure, resumable generator.
+
+Pseudocode of ``evolve``::
+
+    if starting:   P <- uniform random genomes;  evaluate P;  yield generation 1
+    else:          P <- the last recorded generation (its rng state restored by the caller)
+    while the last generation did not stop:
+        pool     <- select(P, fitness)              # rank roulette or tournament
+        children <- one_point_crossover(pool, pc)   # consecutive pool rows are random pairs
+        children <- bit_flip_mutation(children, pm)
+        children[-e:] <- the e best of P            # elitism, off by default
+        evaluate children;  yield the new generation
+    stop when the best-fitness design makes up >= stop_share of a generation,
+    or its objective reaches target_objective (feasible), or max_generations
+
+The GA knows nothing of MPI, caches or files: it calls ``evaluate(genomes)``,
+which returns the ``Evaluation`` of every row, and yields plain records.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from .encoding import Encoding
+from .fitness import FitnessConfig, penalised_fitness
+from .operators import (
+    bit_flip_mutation,
+    one_point_crossover,
+    rank_order,
+    rank_selection,
+    tournament_selection,
+)
+
+SELECTIONS = ("rank", "tournament")
+STOP_REASONS = ("converged", "target_reached", "max_generations")
+
+
+@dataclass(frozen=True)
+class GAConfig:
+    """Parameters of the GA (defaults: the paper's, plus documented choices).
+
+    ``rank_pressure`` is Whitley's bias: the best design expects that many
+    copies in the parent pool (the paper does not state it).
+    """
+
+    population: int = 100
+    bits_per_variable: int = 6
+    gray: bool = False
+    selection: str = "rank"
+    rank_pressure: float = 2.0
+    tournament_size: int = 2
+    crossover_probability: float = 1.0
+    mutation_probability: float = 0.002
+    elitism: int = 0
+    stop_share: float = 0.3
+    max_generations: int = 500
+    target_objective: float | None = None
+
+    def __post_init__(self) -> None:
+        def bad(key, allowed, value):
+            raise ValueError(f"ga.{key} must be {allowed}; got {value!r}")
+
+        if not (isinstance(self.population, int) and self.population >= 2):
+            bad("population", "an integer >= 2", self.population)
+        if not (isinstance(self.bits_per_variable, int) and 1 <= self.bits_per_variable <= 30):
+            bad("bits_per_variable", "an integer in 1..30", self.bits_per_variable)
+        if self.selection not in SELECTIONS:
+            bad("selection", f"one of {', '.join(SELECTIONS)}", self.selection)
+        if not 1.0 <= self.rank_pressure <= 2.0:
+            bad("rank_pressure", "in [1, 2]", self.rank_pressure)
+        if not (isinstance(self.tournament_size, int) and self.tournament_size >= 1):
+            bad("tournament_size", "an integer >= 1", self.tournament_size)
+        for key in ("crossover_probability", "mutation_probability"):
+            v = getattr(self, key)
+            if not 0.0 <= v <= 1.0:
+                bad(key, "in [0, 1]", v)
+        if not (isinstance(self.elitism, int) and 0 <= self.elitism < self.population):
+            bad("elitism", f"an integer in 0..{self.population - 1}", self.elitism)
+        if not 0.0 < self.stop_share <= 1.0:
+            bad("stop_share", "in (0, 1]", self.stop_share)
+        if not (isinstance(self.max_generations, int) and self.max_generations >= 1):
+            bad("max_generations", "an integer >= 1", self.max_generations)
+        t = self.target_objective
+        if t is not None and not math.isfinite(t):
+            bad("target_objective", "a finite number", t)
+
+
+@dataclass
+class Generation:
+    """One evaluated generation. ``generation`` counts from 1 (the random one)."""
+
+    generation: int
+    genomes: np.ndarray  # (P, L) uint8
+    designs: np.ndarray  # (P, n_var)
+    evaluation: object  # problems.Evaluation
+    fitness: np.ndarray  # (P,)
+    best_index: int
+    best_share: float
+    stop_reason: str | None
+
+
+def breed(
+    genomes: np.ndarray, fitness: np.ndarray, rng: np.random.Generator, config: GAConfig
+) -> np.ndarray:
+    """The next generation's genomes from the current one (selection, crossover, mutation)."""
+    n = config.population
+    if config.selection == "rank":
+        idx = rank_selection(fitness, n, rng, config.rank_pressure)
+    else:
+        idx = tournament_selection(fitness, n, rng, config.tournament_size)
+    children = one_point_crossover(genomes[idx], rng, config.crossover_probability)
+    children = bit_flip_mutation(children, rng, config.mutation_probability)
+    if config.elitism:
+        children[n - config.elitism :] = genomes[rank_order(fitness)[: config.elitism]]
+    return children
+
+
+def stop_reason(
+    generation: int, best_share: float, best_objective: float, best_feasible: bool, config: GAConfig
+) -> str | None:
+    """Why the run stops after this generation, or None."""
+    if generation > 1 and best_share >= config.stop_share:
+        return "converged"
+    t = config.target_objective
+    if t is not None and best_feasible and best_objective <= t:
+        return "target_reached"
+    if generation >= config.max_generations:
+        return "max_generations"
+    return None
+
+
+def assess(
+    generation: int,
+    genomes: np.ndarray,
+    encoding: Encoding,
+    evaluation,
+    config: GAConfig,
+    fitness_config: FitnessConfig,
+) -> Generation:
+    """Fitness, best design, its share and the stop decision of an evaluated generation."""
+    fitness = penalised_fitness(
+        evaluation.objective, evaluation.constraints, evaluation.diverged, fitness_config
+    )
+    best = int(rank_order(fitness)[0])
+    share = float(np.all(genomes == genomes[best], axis=1).mean())
+    reason = stop_reason(
+        generation,
+        share,
+        float(evaluation.objective[best]),
+        bool(evaluation.feasible[best]),
+        config,
+    )
+    return Generation(
+        generation, genomes, encoding.decode(genomes), evaluation, fitness, best, share, reason
+    )
+
+
+def evolve(
+    config: GAConfig,
+    encoding: Encoding,
+    evaluate: Callable[[np.ndarray, np.ndarray], object],
+    rng: np.random.Generator,
+    fitness_config: FitnessConfig = FitnessConfig(),
+    last: Generation | None = None,
+) -> Iterator[Generation]:
+    """Yield evaluated generations until a stop rule fires (module docstring).
+
+    ``evaluate(genomes, designs)`` returns the ``Evaluation`` of every row.
+    ``last`` resumes after a recorded generation; ``rng`` must then be in the
+    state it had right after that generation was yielded.
+    """
+    if last is None:
+        genomes = encoding.random(rng, config.population)
+        last = assess(1, genomes, encoding, evaluate(genomes, encoding.decode(genomes)),
+                      config, fitness_config)
+        yield last
+    while last.stop_reason is None:
+        genomes = breed(last.genomes, last.fitness, rng, config)
+        designs = encoding.decode(genomes)
+        last = assess(last.generation + 1, genomes, encoding, evaluate(genomes, designs),
+                      config, fitness_config)
+        yield last

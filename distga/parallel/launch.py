@@ -1,0 +1,112 @@
+"""Start-up under MPI: who validates, who runs the GA, who serves, and how a job ends.
+
+Rank 0 validates the job and the output path and broadcasts the outcome, so a
+bad input ends every rank with exit code 2 before any compute. Rank 0 then
+runs the driver with a ``MasterWorkerEvaluator``; the other ranks ``serve``.
+However rank 0's run ends (finished, interrupted, failed), it sends every
+worker a stop carrying the exit code; an error it cannot report that way ends
+the job with ``MPI_Abort``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import traceback
+
+_LAUNCHER_VARS = ("PMI_RANK", "PMI_SIZE", "PMIX_RANK", "OMPI_COMM_WORLD_SIZE", "MPI_LOCALRANKID",
+                  "HYDRA_CONTROL_FD")
+
+
+def launched_by_mpi() -> bool:
+    """True when an MPI launcher (mpiexec, mpirun, srun with PMI) started this process."""
+    forced = os.environ.get("DISTGA_MPI")
+    if forced is not None:
+        return forced == "1"
+    if any(v in os.environ for v in _LAUNCHER_VARS):
+        return True
+    return int(os.environ.get("SLURM_NTASKS", "1")) > 1 and "SLURM_PROCID" in os.environ
+
+
+def world():
+    """``MPI.COMM_WORLD`` under an MPI launcher, else None (MPI is not initialised)."""
+    if not launched_by_mpi():
+        return None
+    from mpi4py import MPI
+
+    return MPI.COMM_WORLD
+
+
+def library_version() -> str:
+    from mpi4py import MPI
+
+    return MPI.Get_library_version().strip().splitlines()[0]
+
+
+def _fault_hook():
+    """``DISTGA_TEST_FAULT=RANK:TASK`` makes that worker raise before its TASK-th analysis."""
+    spec = os.environ.get("DISTGA_TEST_FAULT")
+    if not spec:
+        return None
+    rank_s, _, task_s = spec.partition(":")
+    from mpi4py import MPI
+
+    if MPI.COMM_WORLD.Get_rank() != int(rank_s):
+        return None
+
+    def fault(n_tasks: int) -> None:
+        if n_tasks >= int(task_s or 0):
+            raise RuntimeError(f"injected test fault on rank {rank_s} at task {n_tasks}")
+
+    return fault
+
+
+def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
+    from ..problems import make_problem
+    from .master_worker import MasterWorkerEvaluator, serve
+
+    rank = comm.Get_rank()
+    if rank != 0:
+        for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
+            signal.signal(s, lambda *_: None)  # rank 0 decides; it stops us
+        setup = comm.bcast(None, root=0)
+        if not setup["ok"]:
+            return setup["code"]
+        try:
+            problem = make_problem(setup["spec"])
+        except Exception:
+            traceback.print_exc()
+            comm.Abort(1)
+        return serve(problem, comm, fault=_fault_hook())
+    try:
+        job, out, resume = prepare_run(args)
+        setup = {"ok": True, "spec": job.problem_spec()}
+    except usage_error as e:
+        print(f"distga: error: {e}", file=sys.stderr, flush=True)
+        comm.bcast({"ok": False, "code": 2}, root=0)
+        return 2
+    except Exception:
+        traceback.print_exc()
+        comm.bcast({"ok": False, "code": 1}, root=0)
+        return 1
+    comm.bcast(setup, root=0)
+    par = job.section("parallel")
+    evaluator = None
+    code = 1
+    try:
+        problem = make_problem(job.problem_spec())
+        evaluator = MasterWorkerEvaluator(problem, comm, par["master_share"], par["chunking"])
+        code = run_job(job, out, resume, args, evaluator)
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        try:
+            if evaluator is not None:
+                evaluator.close(code)
+        except Exception:
+            comm.Abort(code or 1)
+    return code

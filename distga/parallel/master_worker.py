@@ -1,0 +1,267 @@
+"""Master/worker evaluation over MPI with numpy buffers (upper-case mpi4py methods).
+
+Protocol (all messages float64 arrays except errors):
+
+* task, master -> worker, tag TASK: ``[start, count, designs (count x n_var) ...]``
+* result, worker -> master, tag RESULT: ``[start, count, busy_s, comm_s, rows ...]``
+  with one row ``(objective, g_1..g_m, peak_1..peak_p, diverged)`` per design
+* stop, master -> worker, tag STOP: ``[exit_code]``
+* error, worker -> master, tag ERROR: the traceback as UTF-8 bytes (uint8)
+
+Load balance: *dynamic hand-out* by default. The designs are cut into chunks of
+a multiple of the kernel's lane count; each worker gets one, and gets the next
+when its result comes back; the master analyses a chunk itself whenever no
+result is waiting (``master_share > 0``). Chunks go to whoever is free, so a
+slow or oversubscribed rank simply takes fewer. ``chunking = "static"`` gives
+each rank one balanced slice instead (the master ``master_share`` of a
+worker's), the cheapest in messages when ranks are equal. Results are placed by
+index and the kernel's result does not depend on its batch, so any split gives
+bitwise the same evaluation.
+
+Idle waits poll with short sleeps instead of blocking in MPI, so an idle rank
+does not steal a core from a busy one when ranks are oversubscribed, and the
+master notices a stop request while it waits.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+from mpi4py import MPI
+
+from ..evaluators.serial import Interrupted, RankTiming
+from ..problems.base import Evaluation, Problem
+
+TAG_TASK, TAG_STOP, TAG_RESULT, TAG_ERROR = 11, 12, 13, 14
+LANES = 8
+
+
+class RemoteError(RuntimeError):
+    """An exception raised on a worker rank; carries its traceback text."""
+
+    def __init__(self, rank: int, text: str) -> None:
+        super().__init__(f"exception on rank {rank}:\n{text}")
+        self.rank = rank
+        self.text = text
+
+
+def _poll(comm, source: int, tag: int, status, give_up: Callable[[], bool] | None = None) -> bool:
+    """Wait for a message; spin briefly, then sleep between probes. False if ``give_up``."""
+    t0 = time.perf_counter()
+    pause = 0.0
+    while not comm.Iprobe(source=source, tag=tag, status=status):
+        if give_up is not None and give_up():
+            return False
+        if time.perf_counter() - t0 > 2e-3:
+            pause = min(2e-3, pause * 2 if pause else 5e-5)
+            time.sleep(pause)
+    return True
+
+
+def _pack(ev: Evaluation) -> np.ndarray:
+    return np.column_stack([ev.objective, ev.constraints, ev.peaks, ev.diverged.astype(float)])
+
+
+def _unpack(rows: np.ndarray, m: int, p: int) -> Evaluation:
+    return Evaluation(rows[:, 0].copy(), rows[:, 1 : 1 + m].copy(),
+                      rows[:, 1 + m : 1 + m + p].copy(), rows[:, 1 + m + p] != 0.0)
+
+
+class MasterWorkerEvaluator:
+    """Rank 0's evaluator: ``analyse(designs)`` spread over every rank of ``comm``."""
+
+    def __init__(self, problem: Problem, comm, master_share: float = 1.0,
+                 chunking: str = "dynamic", stop_requested: Callable[[], bool] | None = None):
+        self.problem = problem
+        self.comm = comm
+        self.n_ranks = comm.Get_size()
+        self.master_share = master_share
+        self.chunking = chunking
+        self.stop_requested = stop_requested or (lambda: False)
+        self.library = MPI.Get_library_version().strip().splitlines()[0]
+        self.timing = RankTiming.zeros(self.n_ranks)
+        self._m, self._p = problem.n_constraints, problem.n_peaks
+        self._width = 1 + self._m + self._p + 1
+        self.sent = 0  # designs sent to workers, over the run
+        self._closed = False
+
+    def warm_up(self) -> float:
+        """Compile or load the kernel on every rank; the slowest rank's seconds."""
+        t0 = time.perf_counter()
+        self.problem.evaluate(0.5 * (self.problem.lower + self.problem.upper)[None, :])
+        mine = np.array([time.perf_counter() - t0])
+        worst = np.zeros(1)
+        self.comm.Reduce(mine, worst, op=MPI.MAX, root=0)
+        return float(worst[0])
+
+    def take_timing(self) -> RankTiming:
+        t, self.timing = self.timing, RankTiming.zeros(self.n_ranks)
+        return t
+
+    # -- splitting ---------------------------------------------------------
+    def _chunks(self, n: int) -> list[tuple[int, int]]:
+        workers = self.n_ranks - 1
+        if self.chunking == "static":
+            w = np.array([self.master_share] + [1.0] * workers)
+            ends = np.rint(np.cumsum(w) / w.sum() * n).astype(int)
+            starts = np.concatenate([[0], ends[:-1]])
+            return [(int(s), int(e - s)) for s, e in zip(starts, ends)]
+        # dynamic: about four chunks per rank, a multiple of the lane count
+        size = max(LANES, -(-n // (4 * self.n_ranks) // LANES) * LANES)
+        return [(s, min(size, n - s)) for s in range(0, n, size)]
+
+    # -- the evaluation ----------------------------------------------------
+    def analyse(self, designs: np.ndarray) -> Evaluation:
+        designs = np.ascontiguousarray(designs, dtype=np.float64)
+        n = len(designs)
+        rows = np.empty((n, self._width))
+        t_start = time.perf_counter()
+        busy = np.zeros(self.n_ranks)
+        comm_s = np.zeros(self.n_ranks)
+        counts = np.zeros(self.n_ranks, dtype=np.int64)
+        chunks = self._chunks(n)
+        if self.chunking == "static":
+            mine = deque([chunks[0]] if chunks[0][1] else [])
+            queue = deque()
+            todo = {w: [chunks[w]] for w in range(1, self.n_ranks) if chunks[w][1]}
+        else:
+            mine = None
+            queue = deque(chunks)
+            todo = None
+        outstanding: dict[int, tuple[int, int]] = {}
+
+        def send(worker: int, chunk: tuple[int, int]) -> None:
+            s, c = chunk
+            msg = np.empty(2 + c * designs.shape[1])
+            msg[0], msg[1] = s, c
+            msg[2:] = designs[s : s + c].ravel()
+            t0 = time.perf_counter()
+            self.comm.Send(msg, dest=worker, tag=TAG_TASK)
+            comm_s[0] += time.perf_counter() - t0
+            outstanding[worker] = chunk
+            self.sent += c
+
+        def local(chunk: tuple[int, int]) -> None:
+            s, c = chunk
+            t0 = time.perf_counter()
+            rows[s : s + c] = _pack(self.problem.evaluate(designs[s : s + c]))
+            busy[0] += time.perf_counter() - t0
+            counts[0] += c
+
+        status = MPI.Status()
+
+        def receive() -> int:
+            t0 = time.perf_counter()
+            src, tag = status.Get_source(), status.Get_tag()
+            if tag == TAG_ERROR:
+                buf = np.empty(status.Get_count(MPI.BYTE), dtype=np.uint8)
+                self.comm.Recv(buf, source=src, tag=TAG_ERROR)
+                raise RemoteError(src, buf.tobytes().decode(errors="replace"))
+            buf = np.empty(status.Get_count(MPI.DOUBLE))
+            self.comm.Recv(buf, source=src, tag=TAG_RESULT)
+            s, c = int(buf[0]), int(buf[1])
+            busy[src] += buf[2]
+            comm_s[src] += buf[3]
+            counts[src] += c
+            rows[s : s + c] = buf[4:].reshape(c, self._width)
+            del outstanding[src]
+            comm_s[0] += time.perf_counter() - t0
+            return src
+
+        if todo is not None:
+            for w, ch in todo.items():
+                send(w, ch[0])
+        else:
+            for w in range(1, self.n_ranks):
+                if queue:
+                    send(w, queue.popleft())
+        dropping = False
+        while outstanding or queue or mine:
+            if self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status):
+                src = receive()
+                if queue and not dropping:
+                    send(src, queue.popleft())
+                continue
+            if not dropping and self.stop_requested():
+                dropping = True
+                queue.clear()
+                if mine:
+                    mine.clear()
+            if mine:
+                local(mine.popleft())
+            elif queue and not dropping and (self.master_share > 0 or self.n_ranks == 1):
+                local(queue.popleft())
+            elif outstanding:
+                _poll(self.comm, MPI.ANY_SOURCE, MPI.ANY_TAG, status)
+            elif queue and dropping:
+                queue.clear()
+        if dropping:
+            raise Interrupted("stop requested during a generation")
+        wall = time.perf_counter() - t_start
+        t = RankTiming(busy, comm_s, np.maximum(wall - busy - comm_s, 0.0), counts)
+        self.timing.add(t)
+        return _unpack(rows, self._m, self._p)
+
+    def close(self, exit_code: int = 0) -> None:
+        """Tell every worker to stop (they exit with ``exit_code``)."""
+        if self._closed:
+            return
+        self._closed = True
+        msg = np.array([float(exit_code)])
+        for w in range(1, self.n_ranks):
+            self.comm.Send(msg, dest=w, tag=TAG_STOP)
+
+
+def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) -> int:
+    """A worker's loop: analyse tasks from rank 0 until told to stop; the exit code.
+
+    ``fault(n_tasks)`` is a test hook called before each analysis (it may raise).
+    An exception is sent to the master with its traceback and the worker then
+    waits for the master's stop (the master ends the job).
+    """
+    status = MPI.Status()
+    n_var = problem.n_var
+    t0 = time.perf_counter()
+    problem.evaluate(0.5 * (problem.lower + problem.upper)[None, :])
+    warm = np.array([time.perf_counter() - t0])
+    comm.Reduce(warm, None, op=MPI.MAX, root=0)
+    tasks = 0
+    comm_s = 0.0
+    while True:
+        _poll(comm, 0, MPI.ANY_TAG, status)
+        t0 = time.perf_counter()
+        tag = status.Get_tag()
+        buf = np.empty(status.Get_count(MPI.DOUBLE))
+        comm.Recv(buf, source=0, tag=tag)
+        comm_s += time.perf_counter() - t0
+        if tag == TAG_STOP:
+            return int(buf[0])
+        s, c = int(buf[0]), int(buf[1])
+        try:
+            if fault is not None:
+                fault(tasks)
+            t1 = time.perf_counter()
+            ev = problem.evaluate(buf[2:].reshape(c, n_var))
+            busy = time.perf_counter() - t1
+            out = np.empty(4 + c * (1 + problem.n_constraints + problem.n_peaks + 1))
+            out[0], out[1], out[2], out[3] = s, c, busy, comm_s
+            out[4:] = _pack(ev).ravel()
+        except Exception:
+            text = traceback.format_exc()
+            comm.Send(np.frombuffer(text.encode(), dtype=np.uint8), dest=0, tag=TAG_ERROR)
+            # wait (bounded) for the master's stop; it ends the job
+            deadline = time.perf_counter() + 30.0
+            if _poll(comm, 0, TAG_STOP, status, give_up=lambda: time.perf_counter() > deadline):
+                buf = np.empty(1)
+                comm.Recv(buf, source=0, tag=TAG_STOP)
+                return int(buf[0]) or 1
+            comm.Abort(1)
+            return 1
+        t0 = time.perf_counter()
+        comm.Send(out, dest=0, tag=TAG_RESULT)
+        comm_s = time.perf_counter() - t0
+        tasks += 1

@@ -1,0 +1,9 @@
+"""The HDF5 run log: one file a run, one row a generation, readable while written.
+
+Only this package imports h5py. See ``hdf5`` for the layout and the file-safety
+mechanism.
+"""
+
+from .hdf5 import FORMAT, FORMAT_VERSION, STATUSES, RunLogError, RunReader, RunWriter, repair
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "STATUSES", "RunLogError", "RunReader", "RunWriter", "repair"]

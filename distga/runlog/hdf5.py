@@ -1,0 +1,359 @@
+"""HDF5 run log writer and reader.
+
+Layout (``format`` = "distga-run")::
+
+    /                      attrs: format, format_version, job (TOML text as run), seed,
+                           n_ranks, n_islands, status, stop_reason, generations (commit
+                           marker, written last), versions (JSON), mpi_library,
+                           problem (JSON), names (JSON), compile_seconds, created
+    /populations/<i>/      genomes (G, P, L) uint8, designs (G, P, n_var), fitness,
+                           objective, diverged (G, P), constraints (G, P, m),
+                           peaks (G, P, p), new_analyses, cache_hits, best_index,
+                           best_share, wall_time (G,), rng_state (G,) JSON bytes
+    /timing/               rank_busy, rank_comm, rank_idle (G, n_ranks) [s],
+                           rank_designs (G, n_ranks), master_overhead (G,) [s]
+    /best/                 design, genome, objective, constraints, peaks,
+                           generation, population, feasible
+    /migrations            (M,) table: generation, source, target, genome, objective
+
+File safety. The file is created with ``libver="latest"``, every dataset made
+up front, then switched to SWMR (single writer, multiple readers) mode. After
+a generation is appended, every dataset is flushed and only then the root
+``generations`` attribute is bumped and the file flushed again: SWMR orders the
+writes so that the file on disk is consistent at every moment, and readers
+trust only the first ``generations`` rows. Readers open with ``swmr=True``, so
+``distga info`` reads a running or a killed run. A killed writer leaves the
+superblock marked "open for writing"; ``repair`` (used by ``--resume``) copies
+the committed generations into a fresh file and renames it over the old one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+FORMAT = "distga-run"
+FORMAT_VERSION = 1
+STATUSES = ("running", "converged", "max_generations", "target_reached", "interrupted", "failed")
+RNG_BYTES = 512
+
+_PER_GENERATION = {
+    # name: (trailing shape key, dtype, compression)
+    "genomes": ("PL", np.uint8, "lzf"),
+    "designs": ("PV", np.float64, None),
+    "fitness": ("P", np.float64, None),
+    "objective": ("P", np.float64, None),
+    "diverged": ("P", np.bool_, None),
+    "constraints": ("PM", np.float64, None),
+    "peaks": ("PK", np.float64, None),
+    "new_analyses": ("", np.int64, None),
+    "cache_hits": ("", np.int64, None),
+    "best_index": ("", np.int64, None),
+    "best_share": ("", np.float64, None),
+    "wall_time": ("", np.float64, None),
+    "rng_state": ("", f"S{RNG_BYTES}", None),
+}
+_TIMING = ("rank_busy", "rank_comm", "rank_idle", "rank_designs")
+_MIGRATION_FIELDS = ("generation", "source", "target", "objective")
+
+
+class RunLogError(Exception):
+    """A run log that cannot be used: missing, foreign, truncated or inconsistent."""
+
+
+def _chunk(shape):
+    return (1, *shape[1:])
+
+
+class RunWriter:
+    """Create a run log and append generations to it (one writer process).
+
+    Parameters
+    ----------
+    path : output file; must not exist unless ``overwrite``
+    attrs : root attributes (job, seed, n_ranks, ...) written at creation
+    n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks :
+        the fixed shapes of every dataset
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        attrs: dict,
+        *,
+        n_islands: int,
+        population: int,
+        genome_length: int,
+        n_var: int,
+        n_constraints: int,
+        n_peaks: int,
+        n_ranks: int,
+        overwrite: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        mode = "w" if overwrite else "w-"
+        self.f = h5py.File(self.path, mode, libver="latest")
+        try:
+            self._create(attrs, n_islands, population, genome_length, n_var,
+                         n_constraints, n_peaks, n_ranks)
+        except BaseException:
+            self.f.close()
+            raise
+        self.generations = 0
+
+    @classmethod
+    def reopen(cls, path: str | os.PathLike) -> RunWriter:
+        """Open an existing, cleanly closed run log to append to it."""
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self.f = h5py.File(self.path, "r+", libver="latest")
+        self.generations = int(self.f.attrs["generations"])
+        self._bind()
+        self.f.swmr_mode = True
+        return self
+
+    def _create(self, attrs, n_islands, population, genome_length, n_var, n_constraints,
+                n_peaks, n_ranks):
+        f = self.f
+        f.attrs["format"] = FORMAT
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["status"] = "running"
+        f.attrs["stop_reason"] = ""
+        f.attrs["generations"] = 0
+        f.attrs["n_islands"] = n_islands
+        f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        for k, v in attrs.items():
+            f.attrs[k] = v
+        dims = {"P": population, "L": genome_length, "V": n_var, "M": n_constraints,
+                "K": n_peaks, "": None}
+        for i in range(n_islands):
+            g = f.create_group(f"populations/{i}")
+            for name, (key, dtype, comp) in _PER_GENERATION.items():
+                tail = tuple(dims[c] for c in key)
+                g.create_dataset(name, shape=(0, *tail), maxshape=(None, *tail),
+                                 chunks=(64,) if not tail else (1, *tail),
+                                 dtype=dtype, compression=comp)
+        t = f.create_group("timing")
+        for name in _TIMING:
+            t.create_dataset(name, shape=(0, n_ranks), maxshape=(None, n_ranks),
+                             chunks=(64, n_ranks),
+                             dtype=np.int64 if name == "rank_designs" else np.float64)
+        t.create_dataset("master_overhead", shape=(0,), maxshape=(None,), chunks=(64,), dtype=np.float64)
+        b = f.create_group("best")
+        b.create_dataset("design", data=np.full(n_var, np.nan))
+        b.create_dataset("genome", data=np.zeros(genome_length, np.uint8))
+        b.create_dataset("constraints", data=np.full(n_constraints, np.nan))
+        b.create_dataset("peaks", data=np.full(n_peaks, np.nan))
+        for name, dtype in (("objective", np.float64), ("fitness", np.float64),
+                            ("generation", np.int64), ("population", np.int64),
+                            ("feasible", np.bool_)):
+            b.create_dataset(name, data=np.zeros((), dtype))
+        mig = np.dtype([("generation", np.int64), ("source", np.int64), ("target", np.int64),
+                        ("objective", np.float64), ("genome", np.uint8, (genome_length,))])
+        f.create_dataset("migrations", shape=(0,), maxshape=(None,), chunks=(256,), dtype=mig)
+        self._bind()
+        f.flush()
+        f.swmr_mode = True
+
+    def _bind(self):
+        f = self.f
+        self.pops = [f[f"populations/{i}"] for i in range(int(f.attrs["n_islands"]))]
+        self.timing = f["timing"]
+        self.best = f["best"]
+        self.migrations = f["migrations"]
+        self._datasets = [d for g in self.pops for d in g.values()]
+        self._datasets += list(self.timing.values()) + list(self.best.values())
+        self._datasets.append(self.migrations)
+
+    @staticmethod
+    def _put(ds, row: int, value) -> None:
+        if ds.shape[0] <= row:
+            ds.resize(row + 1, axis=0)
+        ds[row] = value
+
+    def append_population(self, island: int, row: int, data: dict) -> None:
+        """Write generation ``row`` (0-based) of population ``island``; not yet committed."""
+        g = self.pops[island]
+        for name in _PER_GENERATION:
+            self._put(g[name], row, data[name])
+
+    def append_timing(self, row: int, timing, master_overhead: float) -> None:
+        for name, values in (("rank_busy", timing.busy), ("rank_comm", timing.comm),
+                             ("rank_idle", timing.idle), ("rank_designs", timing.designs)):
+            self._put(self.timing[name], row, values)
+        self._put(self.timing["master_overhead"], row, master_overhead)
+
+    def append_migrations(self, records: list[tuple]) -> None:
+        """Append migrations ``(generation, source, target, objective, genome)``."""
+        if not records:
+            return
+        m = self.migrations
+        start = m.shape[0]
+        m.resize(start + len(records), axis=0)
+        arr = np.zeros(len(records), dtype=m.dtype)
+        for i, (gen, src, dst, obj, genome) in enumerate(records):
+            arr[i] = (gen, src, dst, obj, genome)
+        m[start:] = arr
+
+    def set_best(self, **values) -> None:
+        for k, v in values.items():
+            self.best[k][...] = v
+
+    def commit(self, generations: int) -> None:
+        """Flush every dataset, then bump the ``generations`` marker and flush the file."""
+        for d in self._datasets:
+            d.flush()
+        self.f.attrs["generations"] = generations
+        self.f.flush()
+        self.generations = generations
+
+    def set_status(self, status: str, stop_reason: str = "") -> None:
+        if status not in STATUSES:
+            raise ValueError(f"status must be one of {STATUSES}")
+        self.f.attrs["status"] = status
+        self.f.attrs["stop_reason"] = stop_reason
+        self.f.flush()
+
+    def set_attr(self, key: str, value) -> None:
+        self.f.attrs[key] = value
+
+    def close(self) -> None:
+        if self.f.id.valid:
+            self.f.close()
+
+
+def _open_read(path) -> h5py.File:
+    p = Path(path)
+    if not p.exists():
+        raise RunLogError(f"{p}: no such file")
+    if not h5py.is_hdf5(p):
+        raise RunLogError(f"{p}: not an HDF5 file (or truncated)")
+    try:
+        f = h5py.File(p, "r", swmr=True, locking=False)
+    except OSError as e:
+        raise RunLogError(f"{p}: cannot be opened as a run log ({e})") from None
+    if f.attrs.get("format") != FORMAT:
+        f.close()
+        raise RunLogError(f"{p}: not a distga run log (attribute 'format' is not {FORMAT!r})")
+    return f
+
+
+class RunReader:
+    """Read a run log, finished, running or killed: only committed generations are shown.
+
+    ``populations(i)`` and ``timing()`` return dicts of numpy arrays cut to the
+    committed ``generations``.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.f = _open_read(self.path)
+        try:
+            self.attrs = {k: _plain(v) for k, v in self.f.attrs.items()}
+            self.generations = int(self.attrs["generations"])
+            self.n_islands = int(self.attrs.get("n_islands", 1))
+            for i in range(self.n_islands):
+                g = self.f[f"populations/{i}"]
+                for name in _PER_GENERATION:
+                    if g[name].shape[0] < self.generations:
+                        raise RunLogError(f"{self.path}: dataset {g[name].name} shorter than "
+                                          f"the {self.generations} committed generations")
+        except RunLogError:
+            self.f.close()
+            raise
+        except (KeyError, OSError, ValueError) as e:
+            self.f.close()
+            raise RunLogError(f"{self.path}: inconsistent run log ({e})") from None
+
+    def __enter__(self) -> RunReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.f.id.valid:
+            self.f.close()
+
+    def refresh(self) -> int:
+        """Re-open the file to see generations committed since; the new count."""
+        self.close()
+        self.__init__(self.path)
+        return self.generations
+
+    @property
+    def job(self) -> str:
+        return self.attrs["job"]
+
+    @property
+    def status(self) -> str:
+        return self.attrs["status"]
+
+    @property
+    def names(self) -> list[str]:
+        return json.loads(self.attrs["names"])
+
+    def population(self, island: int = 0, upto: int | None = None) -> dict[str, np.ndarray]:
+        g = self.f[f"populations/{island}"]
+        n = self.generations if upto is None else min(upto, self.generations)
+        return {name: g[name][:n] for name in _PER_GENERATION}
+
+    def dataset(self, island: int, name: str, upto: int | None = None) -> np.ndarray:
+        n = self.generations if upto is None else min(upto, self.generations)
+        return self.f[f"populations/{island}/{name}"][:n]
+
+    def timing(self) -> dict[str, np.ndarray]:
+        n = self.generations
+        return {name: ds[:n] for name, ds in self.f["timing"].items()}
+
+    def best(self) -> dict:
+        return {k: _plain(v[()]) for k, v in self.f["best"].items()}
+
+    def migrations(self) -> np.ndarray:
+        m = self.f["migrations"][()]
+        return m[m["generation"] <= self.generations]
+
+    def rng_state(self, island: int, generation: int) -> dict:
+        """The RNG state right after ``generation`` (1-based) of ``island``."""
+        raw = self.f[f"populations/{island}/rng_state"][generation - 1]
+        return json.loads(raw.rstrip(b"\0").decode())
+
+
+def _plain(v):
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def repair(path: str | os.PathLike) -> int:
+    """Rewrite ``path`` with only its committed generations, clean and closed.
+
+    Needed before appending to a file whose writer was killed (its superblock
+    still says "open for writing"). Writes a sibling temporary file and renames
+    it over the original; returns the number of generations kept.
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".repair.tmp")
+    with RunReader(path) as r:
+        n = r.generations
+        with h5py.File(tmp, "w", libver="latest") as out:
+            for k, v in r.f.attrs.items():
+                out.attrs[k] = v
+            for name in ("populations", "timing", "best", "migrations"):
+                r.f.copy(r.f[name], out, name=name)
+            for i in range(r.n_islands):
+                for ds in out[f"populations/{i}"].values():
+                    ds.resize(n, axis=0)
+            for ds in out["timing"].values():
+                ds.resize(n, axis=0)
+            m = out["migrations"]
+            m.resize(int((m[()]["generation"] <= n).sum()), axis=0)
+    os.replace(tmp, path)
+    return n
