@@ -33,14 +33,25 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("job", help="job file (TOML)")
     r.add_argument("--out", required=True, help="run log to write (HDF5)")
     r.add_argument("--seed", type=int, default=None, help="override the job's seed")
-    r.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   dest="overrides", help="override a job value (repeatable)")
+    r.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        dest="overrides",
+        help="override a job value (repeatable)",
+    )
     r.add_argument("--quiet", action="store_true", help="no per-generation lines")
     g = r.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue the run in --out")
     g.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    r.add_argument("--warm-cache", nargs="+", default=[], metavar="RUN.h5",
-                   help="start with the analyses of earlier runs of the same problem")
+    r.add_argument(
+        "--warm-cache",
+        nargs="+",
+        default=[],
+        metavar="RUN.h5",
+        help="start with the analyses of earlier runs of the same problem",
+    )
     rs = sub.add_parser("resume", help="continue a run from its log")
     rs.add_argument("run", help="run log (HDF5)")
     rs.add_argument("--quiet", action="store_true")
@@ -65,8 +76,9 @@ def _check_out(path: Path, resume: bool, overwrite: bool) -> None:
             raise UsageError(f"--out {path}: no run log to resume")
         return
     if path.exists() and not overwrite:
-        raise UsageError(f"--out {path}: file exists; use --resume to continue it or "
-                         "--overwrite to replace it")
+        raise UsageError(
+            f"--out {path}: file exists; use --resume to continue it or --overwrite to replace it"
+        )
 
 
 def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int | None):
@@ -77,16 +89,27 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
         raise UsageError(f"--resume: {e}") from None
     job = job_from_text(stored, source=f"{out} (stored job)")
     if job_path is not None or overrides or seed is not None:
-        asked = load_job(job_path, overrides, seed) if job_path else job_from_text(
-            stored, overrides, seed)
-        diff = [f"{s}.{k}: stored {job.values[s][k]!r}, given {asked.values[s][k]!r}"
-                for s in job.values if isinstance(job.values[s], dict)
-                for k in job.values[s] if job.values[s][k] != asked.values[s][k]]
-        diff += [f"{k}: stored {job.values[k]!r}, given {asked.values[k]!r}"
-                 for k in ("seed", "name") if job.values[k] != asked.values[k]]
+        asked = (
+            load_job(job_path, overrides, seed)
+            if job_path
+            else job_from_text(stored, overrides, seed)
+        )
+        diff = [
+            f"{s}.{k}: stored {job.values[s][k]!r}, given {asked.values[s][k]!r}"
+            for s in job.values
+            if isinstance(job.values[s], dict)
+            for k in job.values[s]
+            if job.values[s][k] != asked.values[s][k]
+        ]
+        diff += [
+            f"{k}: stored {job.values[k]!r}, given {asked.values[k]!r}"
+            for k in ("seed", "name")
+            if job.values[k] != asked.values[k]
+        ]
         if diff:
-            raise UsageError(f"--resume {out}: the job differs from the stored one: "
-                             + "; ".join(diff))
+            raise UsageError(
+                f"--resume {out}: the job differs from the stored one: " + "; ".join(diff)
+            )
     return job
 
 
@@ -132,8 +155,11 @@ class StopFlag:
         self.count += 1
         if self.count > 1:
             os._exit(128 + signum)
-        print(f"distga: signal {signal.Signals(signum).name}: stopping after this generation",
-              file=sys.stderr, flush=True)
+        print(
+            f"distga: signal {signal.Signals(signum).name}: stopping after this generation",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def install(self) -> None:
         for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
@@ -148,16 +174,28 @@ def cmd_info(args) -> int:
                 import json
 
                 names = json.loads(r.attrs["names"])
-                analyses = int(r.dataset(0, "new_analyses").sum()) if r.n_islands == 1 else sum(
-                    int(r.dataset(i, "new_analyses").sum()) for i in range(r.n_islands))
+                analyses = (
+                    int(r.dataset(0, "new_analyses").sum())
+                    if r.n_islands == 1
+                    else sum(int(r.dataset(i, "new_analyses").sum()) for i in range(r.n_islands))
+                )
                 wall = float(r.dataset(0, "wall_time").sum())
                 status = r.status
                 if status == "running" and not _writer_alive(Path(path)):
                     status = "running (no writer: killed? resume it)"
-                print(f"{path}: seed {r.attrs['seed']}, {r.attrs['n_ranks']} rank(s), "
-                      f"{r.n_islands} population(s), MPI {r.attrs.get('mpi_library', '?')}")
-                for line in summary_lines(names, r.best(), status, r.attrs.get("stop_reason", ""),
-                                          r.generations, analyses, wall):
+                print(
+                    f"{path}: seed {r.attrs['seed']}, {r.attrs['n_ranks']} rank(s), "
+                    f"{r.n_islands} population(s), MPI {r.attrs.get('mpi_library', '?')}"
+                )
+                for line in summary_lines(
+                    names,
+                    r.best(),
+                    status,
+                    r.attrs.get("stop_reason", ""),
+                    r.generations,
+                    analyses,
+                    wall,
+                ):
                     print(line)
         except RunLogError as e:
             print(f"distga: error: {e}", file=sys.stderr)
@@ -211,10 +249,16 @@ def run_job(job, out: Path, resume: bool, args, evaluator) -> int:
     stop = StopFlag()
     stop.install()
     evaluator.stop_requested = stop
-    runner = Runner(job, evaluator, out, quiet=args.quiet,
-                    overwrite=getattr(args, "overwrite", False), stop_requested=stop,
-                    print_fn=lambda s: print(s, flush=True),
-                    warm_logs=getattr(args, "warm_cache", []))
+    runner = Runner(
+        job,
+        evaluator,
+        out,
+        quiet=args.quiet,
+        overwrite=getattr(args, "overwrite", False),
+        stop_requested=stop,
+        print_fn=lambda s: print(s, flush=True),
+        warm_logs=getattr(args, "warm_cache", []),
+    )
     try:
         result = runner.run(resume=resume)
     except KeyboardInterrupt:

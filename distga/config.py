@@ -10,10 +10,11 @@ writes the resolved job back as TOML (the text stored in every run log).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from .cache import SCOPES
 from .ga import SELECTIONS, FitnessConfig, GAConfig
@@ -64,7 +65,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "bits_per_variable": Key(int, 6, "an integer in 1..30", _between(1, 30)),
         "gray": Key(bool, False, "true or false"),
         "selection": Key(str, "rank", " or ".join(SELECTIONS), SELECTIONS),
-        "rank_pressure": Key(float, 2.0, "in [1, 2]", _between(1, 2)),
+        "rank_pressure": Key(float, 1.8, "in [1, 2]", _between(1, 2)),
         "tournament_size": Key(int, 2, "an integer >= 1", _between(1, 10**6)),
         "crossover_probability": Key(float, 1.0, "in [0, 1]", _between(0, 1)),
         "mutation_probability": Key(float, 0.002, "in [0, 1]", _between(0, 1)),
@@ -82,8 +83,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "scope": Key(str, "run", " or ".join(SCOPES), SCOPES),
     },
     "parallel": {
-        "master_share": Key(float, 1.0, "in [0, 1]: the master's share of a worker's load",
-                            _between(0, 1)),
+        "master_share": Key(
+            float, 1.0, "in [0, 1]: the master's share of a worker's load", _between(0, 1)
+        ),
         "chunking": Key(str, "dynamic", " or ".join(CHUNKING), CHUNKING),
     },
     "islands": {
@@ -98,7 +100,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "stop": Key(str, "all", "any (all stop when one converges) or all", ISLAND_STOPS),
     },
 }
-TOP_LEVEL = {"seed": Key(int, 0, "an integer >= 0", _between(0, 2**63 - 1)), "name": Key(str, "", "a string")}
+TOP_LEVEL = {
+    "seed": Key(int, 0, "an integer >= 0", _between(0, 2**63 - 1)),
+    "name": Key(str, "", "a string"),
+}
 
 
 @dataclass(frozen=True)
@@ -118,8 +123,13 @@ class Job:
         p = self.values["problem"]
         if p["kind"] == "analytic":
             return {"problem": "analytic", "n_var": p["n_var"], "work": p["work"]}
-        spec = {"problem": "suspension", "variant": p["variant"], "dt": p["dt"],
-                "t_end": p["t_end"], "repeat": p["repeat"]}
+        spec = {
+            "problem": "suspension",
+            "variant": p["variant"],
+            "dt": p["dt"],
+            "t_end": p["t_end"],
+            "repeat": p["repeat"],
+        }
         if p["bounds"]:
             spec["bounds"] = {k: tuple(v) for k, v in p["bounds"].items()}
         return spec
@@ -135,8 +145,14 @@ class Job:
 
 
 def _typename(kind: type) -> str:
-    return {int: "an integer", float: "a number", bool: "true or false", str: "a string",
-            list: "a list", dict: "a table"}[kind]
+    return {
+        int: "an integer",
+        float: "a number",
+        bool: "true or false",
+        str: "a string",
+        list: "a list",
+        dict: "a table",
+    }[kind]
 
 
 def _coerce(where: str, key: Key, value: Any) -> Any:
@@ -144,8 +160,7 @@ def _coerce(where: str, key: Key, value: Any) -> Any:
         value = float(value)
     ok_type = isinstance(value, key.kind) and not (key.kind is int and isinstance(value, bool))
     if not ok_type:
-        raise JobError(f"{where}: expected {_typename(key.kind)} ({key.allowed}); "
-                       f"got {value!r}")
+        raise JobError(f"{where}: expected {_typename(key.kind)} ({key.allowed}); got {value!r}")
     if isinstance(key.check, tuple):
         if value not in key.check:
             raise JobError(f"{where}: {value!r} is not allowed; allowed: {', '.join(key.check)}")
@@ -158,8 +173,11 @@ def _check_bounds(bounds: dict) -> dict:
     out = {}
     for name, lu in bounds.items():
         where = f"problem.bounds.{name}"
-        if (not isinstance(lu, list) or len(lu) != 2
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in lu)):
+        if (
+            not isinstance(lu, list)
+            or len(lu) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in lu)
+        ):
             raise JobError(f"{where}: expected [lower, upper] (two numbers); got {lu!r}")
         lo, hi = float(lu[0]), float(lu[1])
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
@@ -176,8 +194,9 @@ def validate(raw: dict) -> Job:
             continue
         if k not in SCHEMA:
             allowed = ", ".join(list(TOP_LEVEL) + [f"[{s}]" for s in SCHEMA])
-            raise JobError(f"unknown {'section' if isinstance(v, dict) else 'key'} {k!r}; "
-                           f"allowed: {allowed}")
+            raise JobError(
+                f"unknown {'section' if isinstance(v, dict) else 'key'} {k!r}; allowed: {allowed}"
+            )
         if not isinstance(v, dict):
             raise JobError(f"{k}: expected a table [{k}]; got {v!r}")
     for k, key in TOP_LEVEL.items():
@@ -202,34 +221,47 @@ def validate(raw: dict) -> Job:
 def _cross_checks(v: dict) -> None:
     ga, prob, isl = v["ga"], v["problem"], v["islands"]
     if ga["elitism"] >= ga["population"]:
-        raise JobError(f"ga.elitism: {ga['elitism']} is out of range; allowed: an integer in "
-                       f"0..{ga['population'] - 1} (below ga.population)")
+        raise JobError(
+            f"ga.elitism: {ga['elitism']} is out of range; allowed: an integer in "
+            f"0..{ga['population'] - 1} (below ga.population)"
+        )
     if prob["kind"] == "suspension":
         n = round(prob["t_end"] / prob["dt"])
         if n < 1 or abs(n * prob["dt"] - prob["t_end"]) > 1e-9 * prob["t_end"]:
-            raise JobError(f"problem.t_end: {prob['t_end']} is not a whole number of steps "
-                           f"problem.dt = {prob['dt']}")
+            raise JobError(
+                f"problem.t_end: {prob['t_end']} is not a whole number of steps "
+                f"problem.dt = {prob['dt']}"
+            )
         from .model.params import ACTIVE_NAMES, PASSIVE_NAMES
 
         names = ACTIVE_NAMES if prob["variant"] == "active" else PASSIVE_NAMES
         for name in prob["bounds"]:
             if name not in names:
-                raise JobError(f"problem.bounds.{name}: unknown variable for the "
-                               f"{prob['variant']} variant; allowed: {', '.join(names)}")
+                raise JobError(
+                    f"problem.bounds.{name}: unknown variable for the "
+                    f"{prob['variant']} variant; allowed: {', '.join(names)}"
+                )
     elif prob["bounds"]:
         raise JobError("problem.bounds: only the suspension problem takes bounds")
     if isl["migrants"] > ga["population"]:
-        raise JobError(f"islands.migrants: {isl['migrants']} is out of range; allowed: "
-                       f"0..{ga['population']} (at most ga.population)")
+        raise JobError(
+            f"islands.migrants: {isl['migrants']} is out of range; allowed: "
+            f"0..{ga['population']} (at most ga.population)"
+        )
     if isl["topology"] == "edges":
         edges = isl["edges"]
         for e in edges:
-            if (not isinstance(e, list) or len(e) != 2
-                    or not all(isinstance(i, int) and 0 <= i < isl["count"] for i in e)):
-                raise JobError(f"islands.edges: each edge must be [source, target] with islands "
-                               f"0..{isl['count'] - 1}; got {e!r}")
+            if (
+                not isinstance(e, list)
+                or len(e) != 2
+                or not all(isinstance(i, int) and 0 <= i < isl["count"] for i in e)
+            ):
+                raise JobError(
+                    f"islands.edges: each edge must be [source, target] with islands "
+                    f"0..{isl['count'] - 1}; got {e!r}"
+                )
     elif isl["edges"]:
-        raise JobError("islands.edges: only used with islands.topology = \"edges\"")
+        raise JobError('islands.edges: only used with islands.topology = "edges"')
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -269,8 +301,7 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
     return raw
 
 
-def load_job(path: str | Path, overrides: list[str] | None = None,
-             seed: int | None = None) -> Job:
+def load_job(path: str | Path, overrides: list[str] | None = None, seed: int | None = None) -> Job:
     """Read, override and validate a job file."""
     p = Path(path)
     try:
@@ -282,8 +313,9 @@ def load_job(path: str | Path, overrides: list[str] | None = None,
     return job_from_text(text, overrides, seed, source=str(p))
 
 
-def job_from_text(text: str, overrides: list[str] | None = None, seed: int | None = None,
-                  source: str = "job") -> Job:
+def job_from_text(
+    text: str, overrides: list[str] | None = None, seed: int | None = None, source: str = "job"
+) -> Job:
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -28,14 +28,19 @@ EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 
 
 def versions() -> dict[str, str]:
-    import h5py
     import numba
 
     import distga
 
-    return {"distga": distga.__version__, "numpy": np.__version__, "numba": numba.__version__,
-            "h5py": h5py.__version__, "hdf5": h5py.version.hdf5_version,
-            "python": sys.version.split()[0]}
+    from .runlog import library_versions
+
+    return {
+        "distga": distga.__version__,
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        **library_versions(),
+        "python": sys.version.split()[0],
+    }
 
 
 @dataclass
@@ -58,19 +63,32 @@ def _progress_line(gen: Generation, new: int, hits: int, seconds: float) -> str:
     e = gen.evaluation
     b = gen.best_index
     feas = "yes" if e.feasible[b] else "no "
-    return (f"gen {gen.generation:4d}  best f {e.objective[b]:10.5g}  feasible {feas}  "
-            f"new {new:5d}  hits {hits:5d}  {seconds:8.3f} s")
+    return (
+        f"gen {gen.generation:4d}  best f {e.objective[b]:10.5g}  feasible {feas}  "
+        f"new {new:5d}  hits {hits:5d}  {seconds:8.3f} s"
+    )
 
 
-def summary_lines(names, best: dict, status: str, stop_reason: str, generations: int,
-                  analyses: int, seconds: float | None = None) -> list[str]:
-    out = [f"status {status}" + (f" ({stop_reason})" if stop_reason else "")
-           + f", {generations} generations, {analyses} analyses"
-           + (f", {seconds:.2f} s" if seconds is not None else "")]
+def summary_lines(
+    names,
+    best: dict,
+    status: str,
+    stop_reason: str,
+    generations: int,
+    analyses: int,
+    seconds: float | None = None,
+) -> list[str]:
+    out = [
+        f"status {status}"
+        + (f" ({stop_reason})" if stop_reason else "")
+        + f", {generations} generations, {analyses} analyses"
+        + (f", {seconds:.2f} s" if seconds is not None else "")
+    ]
     if best.get("generation", 0):
         feas = "feasible" if best["feasible"] else "infeasible"
-        out.append(f"best f = {best['objective']:.6g} ({feas}), found in generation "
-                   f"{best['generation']}")
+        out.append(
+            f"best f = {best['objective']:.6g} ({feas}), found in generation {best['generation']}"
+        )
         out += [f"  {n:>4s} = {v:.6g}" for n, v in zip(names, best["design"])]
     return out
 
@@ -85,24 +103,34 @@ class Runner:
     out : run log path
     """
 
-    def __init__(self, job: Job, evaluator, out: str | Path, *, quiet: bool = False,
-                 overwrite: bool = False, stop_requested: Callable[[], bool] = lambda: False,
-                 print_fn: Callable[[str], None] = print,
-                 warm_logs: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        job: Job,
+        evaluator,
+        out: str | Path,
+        *,
+        quiet: bool = False,
+        overwrite: bool = False,
+        stop_requested: Callable[[], bool] = lambda: False,
+        print_fn: Callable[[str], None] = print,
+        warm_logs: list[str] | None = None,
+    ) -> None:
         self.job = job
         self.problem = make_problem(job.problem_spec())
         self.config = job.ga_config()
         self.fitness_config = job.fitness_config()
-        self.encoding = Encoding(self.problem.lower, self.problem.upper,
-                                 self.config.bits_per_variable, self.config.gray)
+        self.encoding = Encoding(
+            self.problem.lower, self.problem.upper, self.config.bits_per_variable, self.config.gray
+        )
         self.evaluator = evaluator
         self.out = Path(out)
         self.quiet = quiet
         self.overwrite = overwrite
         self.stop_requested = stop_requested
         self.print = print_fn
-        self.cache = FitnessCache(job.section("cache")["scope"], self.problem.n_constraints,
-                                  self.problem.n_peaks)
+        self.cache = FitnessCache(
+            job.section("cache")["scope"], self.problem.n_constraints, self.problem.n_peaks
+        )
         self.cached = CachedEvaluation(self.cache, self._analyse)
         self.warm_logs = warm_logs or []
         self._analyse_seconds = 0.0
@@ -116,37 +144,76 @@ class Runner:
 
     # -- the log ---------------------------------------------------------
     def _attrs(self, compile_seconds: float) -> dict:
-        return {"job": self.job.text(), "seed": self.job.seed, "n_ranks": self.evaluator.n_ranks,
-                "versions": json.dumps(versions()), "mpi_library": self.evaluator.library,
-                "problem": json.dumps(self.problem.describe()),
-                "names": json.dumps(list(self.problem.names)),
-                "compile_seconds": compile_seconds}
+        return {
+            "job": self.job.text(),
+            "seed": self.job.seed,
+            "n_ranks": self.evaluator.n_ranks,
+            "versions": json.dumps(versions()),
+            "mpi_library": self.evaluator.library,
+            "problem": json.dumps(self.problem.describe()),
+            "names": json.dumps(list(self.problem.names)),
+            "compile_seconds": compile_seconds,
+        }
 
     def _new_writer(self, compile_seconds: float) -> RunWriter:
         p = self.problem
-        return RunWriter(self.out, self._attrs(compile_seconds), n_islands=1,
-                         population=self.config.population, genome_length=self.encoding.length,
-                         n_var=p.n_var, n_constraints=p.n_constraints, n_peaks=p.n_peaks,
-                         n_ranks=self.evaluator.n_ranks, overwrite=self.overwrite)
+        return RunWriter(
+            self.out,
+            self._attrs(compile_seconds),
+            n_islands=1,
+            population=self.config.population,
+            genome_length=self.encoding.length,
+            n_var=p.n_var,
+            n_constraints=p.n_constraints,
+            n_peaks=p.n_peaks,
+            n_ranks=self.evaluator.n_ranks,
+            overwrite=self.overwrite,
+        )
 
-    def _record(self, writer: RunWriter, gen: Generation, rng, seconds: float, timing,
-                master_overhead: float) -> None:
+    def _record(
+        self,
+        writer: RunWriter,
+        gen: Generation,
+        rng,
+        seconds: float,
+        timing,
+        master_overhead: float,
+    ) -> None:
         e = gen.evaluation
         row = gen.generation - 1
-        writer.append_population(0, row, {
-            "genomes": gen.genomes, "designs": gen.designs, "fitness": gen.fitness,
-            "objective": e.objective, "diverged": e.diverged, "constraints": e.constraints,
-            "peaks": e.peaks, "new_analyses": self.cached.last_new,
-            "cache_hits": self.cached.last_hits, "best_index": gen.best_index,
-            "best_share": gen.best_share, "wall_time": seconds, "rng_state": _rng_json(rng)})
+        writer.append_population(
+            0,
+            row,
+            {
+                "genomes": gen.genomes,
+                "designs": gen.designs,
+                "fitness": gen.fitness,
+                "objective": e.objective,
+                "diverged": e.diverged,
+                "constraints": e.constraints,
+                "peaks": e.peaks,
+                "new_analyses": self.cached.last_new,
+                "cache_hits": self.cached.last_hits,
+                "best_index": gen.best_index,
+                "best_share": gen.best_share,
+                "wall_time": seconds,
+                "rng_state": _rng_json(rng),
+            },
+        )
         writer.append_timing(row, timing, master_overhead)
-        b = gen.best_index
-        if self.best is None or gen.fitness[b] > self.best["fitness"]:
-            self.best = {"design": gen.designs[b].copy(), "genome": gen.genomes[b].copy(),
-                         "objective": float(e.objective[b]), "fitness": float(gen.fitness[b]),
-                         "constraints": e.constraints[b].copy(), "peaks": e.peaks[b].copy(),
-                         "generation": gen.generation, "population": 0,
-                         "feasible": bool(e.feasible[b])}
+        b = best_candidate(gen)
+        if self.best is None or _better(gen, b, self.best):
+            self.best = {
+                "design": gen.designs[b].copy(),
+                "genome": gen.genomes[b].copy(),
+                "objective": float(e.objective[b]),
+                "fitness": float(gen.fitness[b]),
+                "constraints": e.constraints[b].copy(),
+                "peaks": e.peaks[b].copy(),
+                "generation": gen.generation,
+                "population": 0,
+                "feasible": bool(e.feasible[b]),
+            }
             writer.set_best(**self.best)
         writer.commit(gen.generation)
 
@@ -165,12 +232,19 @@ class Runner:
                     self.cache.end_generation(genome_keys(data["genomes"][i]))
         self.cached.total_new = int(data["new_analyses"].sum())
         last = g - 1
-        gen = assess(g, data["genomes"][last], self.encoding, _evaluation(data, last), self.config,
-                     self.fitness_config)
+        gen = assess(
+            g,
+            data["genomes"][last],
+            self.encoding,
+            _evaluation(data, last),
+            self.config,
+            self.fitness_config,
+        )
         rng.bit_generator.state = reader.rng_state(0, g)
         best = reader.best()
-        self.best = {k: (np.asarray(v) if isinstance(v, np.ndarray) else v)
-                     for k, v in best.items()}
+        self.best = {
+            k: (np.asarray(v) if isinstance(v, np.ndarray) else v) for k, v in best.items()
+        }
         self.elapsed_before = float(data["wall_time"].sum())
         return gen
 
@@ -185,8 +259,12 @@ class Runner:
             with RunReader(self.out) as reader:
                 last = self._restore(reader, rng)
                 status = reader.status
-            if last.stop_reason is not None and status != "interrupted" and status != "failed" \
-                    and status != "running":
+            if (
+                last.stop_reason is not None
+                and status != "interrupted"
+                and status != "failed"
+                and status != "running"
+            ):
                 self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
                 return self._result(status, last.stop_reason, last.generation, 0.0)
             repair(self.out)
@@ -195,21 +273,25 @@ class Runner:
             if last.stop_reason is not None:  # it had finished but was not marked so
                 writer.set_status(_status_of(last.stop_reason), last.stop_reason)
                 writer.close()
-                return self._result(_status_of(last.stop_reason), last.stop_reason,
-                                    last.generation, 0.0)
+                return self._result(
+                    _status_of(last.stop_reason), last.stop_reason, last.generation, 0.0
+                )
         else:
             self.prefill_cache()
             writer = self._new_writer(compile_seconds)
         if not self.quiet:
-            self.print(f"compile/load {compile_seconds:.2f} s on {self.evaluator.n_ranks} "
-                       f"rank(s); writing {self.out}")
+            self.print(
+                f"compile/load {compile_seconds:.2f} s on {self.evaluator.n_ranks} "
+                f"rank(s); writing {self.out}"
+            )
         status, reason = "failed", ""
         t_run = time.perf_counter()
         gen = last
         try:
             self.evaluator.take_timing()
-            stream = evolve(self.config, self.encoding, self.cached, rng, self.fitness_config,
-                            last=last)
+            stream = evolve(
+                self.config, self.encoding, self.cached, rng, self.fitness_config, last=last
+            )
             t0 = time.perf_counter()
             for gen in stream:
                 seconds = time.perf_counter() - t0
@@ -218,8 +300,9 @@ class Runner:
                 self._analyse_seconds = 0.0
                 self._record(writer, gen, rng, seconds, timing, overhead)
                 if not self.quiet:
-                    self.print(_progress_line(gen, self.cached.last_new, self.cached.last_hits,
-                                              seconds))
+                    self.print(
+                        _progress_line(gen, self.cached.last_new, self.cached.last_hits, seconds)
+                    )
                 if gen.stop_reason is None and self.stop_requested():
                     status, reason = "interrupted", "signal"
                     break
@@ -242,30 +325,50 @@ class Runner:
         seconds = time.perf_counter() - t_run
         result = self._result(status, reason, gen.generation if gen else 0, seconds)
         if not self.quiet:
-            for line in summary_lines(self.problem.names, self.best or {}, status, reason,
-                                      result.generations, result.analyses, seconds):
+            for line in summary_lines(
+                self.problem.names,
+                self.best or {},
+                status,
+                reason,
+                result.generations,
+                result.analyses,
+                seconds,
+            ):
                 self.print(line)
         return result
 
     def _result(self, status, reason, generations, seconds) -> RunResult:
-        return RunResult(status, reason, generations, self.best or {}, self.cached.total_new,
-                         seconds, self.out, self.problem.names)
+        return RunResult(
+            status,
+            reason,
+            generations,
+            self.best or {},
+            self.cached.total_new,
+            seconds,
+            self.out,
+            self.problem.names,
+        )
 
     def prefill_cache(self) -> None:
         """Fill the cache from earlier runs' logs of the same problem (``--warm-cache``)."""
         if not self.warm_logs:
             return
         if self.cache.scope != "run":
-            raise ValueError("--warm-cache needs cache.scope = \"run\"")
+            raise ValueError('--warm-cache needs cache.scope = "run"')
         mine = (self.problem.describe(), self.config.bits_per_variable, self.config.gray)
         for path in self.warm_logs:
             with RunReader(path) as r:
                 other = job_from_text(r.job)
-                theirs = (make_problem(other.problem_spec()).describe(),
-                          other.ga_config().bits_per_variable, other.ga_config().gray)
+                theirs = (
+                    make_problem(other.problem_spec()).describe(),
+                    other.ga_config().bits_per_variable,
+                    other.ga_config().gray,
+                )
                 if theirs != mine or other.problem_spec() != self.job.problem_spec():
-                    raise ValueError(f"--warm-cache {path}: a different problem or encoding "
-                                     f"({theirs[0]}, bits {theirs[1]}, gray {theirs[2]})")
+                    raise ValueError(
+                        f"--warm-cache {path}: a different problem or encoding "
+                        f"({theirs[0]}, bits {theirs[1]}, gray {theirs[2]})"
+                    )
                 for isl in range(r.n_islands):
                     d = r.population(isl)
                     for i in range(r.generations):
@@ -274,10 +377,30 @@ class Runner:
 
 def _evaluation(data: dict, i: int) -> Evaluation:
     """Generation ``i`` (0-based) of a population read from a run log."""
-    return Evaluation(data["objective"][i], data["constraints"][i], data["peaks"][i],
-                      data["diverged"][i])
+    return Evaluation(
+        data["objective"][i], data["constraints"][i], data["peaks"][i], data["diverged"][i]
+    )
+
+
+def best_candidate(gen: Generation) -> int:
+    """The generation's best design: the fittest feasible one, else the fittest."""
+    feasible = np.flatnonzero(gen.evaluation.feasible)
+    if len(feasible):
+        return int(feasible[np.argmax(gen.fitness[feasible])])
+    return gen.best_index
+
+
+def _better(gen: Generation, i: int, best: dict) -> bool:
+    """Feasible beats infeasible; then higher fitness; ties keep the earlier design."""
+    feasible = bool(gen.evaluation.feasible[i])
+    if feasible != bool(best["feasible"]):
+        return feasible
+    return bool(gen.fitness[i] > best["fitness"])
 
 
 def _status_of(stop_reason: str) -> str:
-    return {"converged": "converged", "target_reached": "target_reached",
-            "max_generations": "max_generations"}[stop_reason]
+    return {
+        "converged": "converged",
+        "target_reached": "target_reached",
+        "max_generations": "max_generations",
+    }[stop_reason]

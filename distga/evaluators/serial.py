@@ -64,8 +64,11 @@ class SerialEvaluator:
             self.timing.busy[0] += time.perf_counter() - t0
         self.timing.designs[0] += len(designs)
         p = self.problem
-        return parts[0] if len(parts) == 1 else Evaluation.concatenate(
-            parts, p.n_constraints, p.n_peaks)
+        return (
+            parts[0]
+            if len(parts) == 1
+            else Evaluation.concatenate(parts, p.n_constraints, p.n_peaks)
+        )
 
     def take_timing(self) -> RankTiming:
         """The timings accumulated since the last call, then reset."""

@@ -5,7 +5,16 @@ nothing of MPI, HDF5 or the physical model.
 """
 
 from .encoding import Encoding
-from .engine import SELECTIONS, STOP_REASONS, GAConfig, Generation, assess, breed, evolve, stop_reason
+from .engine import (
+    SELECTIONS,
+    STOP_REASONS,
+    GAConfig,
+    Generation,
+    assess,
+    breed,
+    evolve,
+    stop_reason,
+)
 from .fitness import FitnessConfig, penalised_fitness
 from .operators import (
     bit_flip_mutation,

@@ -28,7 +28,9 @@ class Encoding:
             raise ValueError("lower and upper bounds must be vectors of the same length")
         if not (lo < hi).all():
             i = int(np.argmin(lo < hi))
-            raise ValueError(f"bounds of variable {i}: lower ({lo[i]}) must be below upper ({hi[i]})")
+            raise ValueError(
+                f"bounds of variable {i}: lower ({lo[i]}) must be below upper ({hi[i]})"
+            )
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
         weights = (1 << np.arange(self.bits - 1, -1, -1)).astype(np.int64)

@@ -36,6 +36,7 @@ from .operators import (
 )
 
 SELECTIONS = ("rank", "tournament")
+DEFAULT_FITNESS = FitnessConfig()
 STOP_REASONS = ("converged", "target_reached", "max_generations")
 
 
@@ -51,7 +52,7 @@ class GAConfig:
     bits_per_variable: int = 6
     gray: bool = False
     selection: str = "rank"
-    rank_pressure: float = 2.0
+    rank_pressure: float = 1.8
     tournament_size: int = 2
     crossover_probability: float = 1.0
     mutation_probability: float = 0.002
@@ -164,7 +165,7 @@ def evolve(
     encoding: Encoding,
     evaluate: Callable[[np.ndarray, np.ndarray], object],
     rng: np.random.Generator,
-    fitness_config: FitnessConfig = FitnessConfig(),
+    fitness_config: FitnessConfig = DEFAULT_FITNESS,
     last: Generation | None = None,
 ) -> Iterator[Generation]:
     """Yield evaluated generations until a stop rule fires (module docstring).
@@ -175,12 +176,24 @@ def evolve(
     """
     if last is None:
         genomes = encoding.random(rng, config.population)
-        last = assess(1, genomes, encoding, evaluate(genomes, encoding.decode(genomes)),
-                      config, fitness_config)
+        last = assess(
+            1,
+            genomes,
+            encoding,
+            evaluate(genomes, encoding.decode(genomes)),
+            config,
+            fitness_config,
+        )
         yield last
     while last.stop_reason is None:
         genomes = breed(last.genomes, last.fitness, rng, config)
         designs = encoding.decode(genomes)
-        last = assess(last.generation + 1, genomes, encoding, evaluate(genomes, designs),
-                      config, fitness_config)
+        last = assess(
+            last.generation + 1,
+            genomes,
+            encoding,
+            evaluate(genomes, designs),
+            config,
+            fitness_config,
+        )
         yield last

@@ -18,9 +18,10 @@ def penalised_fitness(
     objective: np.ndarray,
     constraints: np.ndarray,
     diverged: np.ndarray,
-    config: FitnessConfig = FitnessConfig(),
+    config: FitnessConfig | None = None,
 ) -> np.ndarray:
     """Fitness to maximise; ``-inf`` for diverged or non-finite analyses (ranked last)."""
+    config = config or FitnessConfig()
     penalty = np.maximum(constraints, 0.0).sum(axis=1)
     with np.errstate(invalid="ignore", over="ignore"):
         y = config.fmax - config.alpha * objective - config.eta * penalty

@@ -9,10 +9,12 @@ from .kernels import (
     DIVERGENCE_LIMIT,
     NCHAN,
     analyse_batch,
+    analyse_batch_on,
     assemble_mck,
     reference_peaks,
     reference_response,
     road,
+    road_table,
     system_matrix,
 )
 
@@ -20,6 +22,8 @@ __all__ = [
     "DIVERGENCE_LIMIT",
     "NCHAN",
     "analyse_batch",
+    "analyse_batch_on",
+    "road_table",
     "assemble_mck",
     "params",
     "reference_peaks",

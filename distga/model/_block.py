@@ -18,6 +18,7 @@ ROW_X = 140
 ROW_Y = 142
 ROW_PEAK = 152
 ROWS = 158
+REST_LIMIT = 1e-150
 
 
 @njit(cache=True)
@@ -149,3 +150,14 @@ def run_block(w, g2, r0, rh, qs, n_forced, n_steps):
                 v5 = abs(n1 - (_B + _D) * n4 - n3)
                 m5 = w[1256 + k]
                 w[1256 + k] = m5 if m5 >= v5 else v5
+            if (n & 31) == 31:
+                # At rest: a state this small cannot raise any maximum again, so
+                # the rest of the horizon changes nothing (and would crawl
+                # through subnormal numbers). A diverging design never gets here.
+                big = 0.0
+                for k in range(LANES):
+                    for r in range(ROW_Y, ROW_Y + 10):
+                        v = abs(w[r * LANES + k])
+                        big = big if big >= v else v
+                if big < REST_LIMIT:
+                    break

@@ -47,6 +47,7 @@ ROW_X = {row_x}
 ROW_Y = {row_y}
 ROW_PEAK = {row_peak}
 ROWS = {rows}
+REST_LIMIT = 1e-150
 
 
 @njit(cache=True)
@@ -82,6 +83,17 @@ def run_block(w, g2, r0, rh, qs, n_forced, n_steps):
             for k in range(LANES):
 {free}
 {track}
+            if (n & 31) == 31:
+                # At rest: a state this small cannot raise any maximum again, so
+                # the rest of the horizon changes nothing (and would crawl
+                # through subnormal numbers). A diverging design never gets here.
+                big = 0.0
+                for k in range(LANES):
+                    for r in range(ROW_Y, ROW_Y + 10):
+                        v = abs(w[r * LANES + k])
+                        big = big if big >= v else v
+                if big < REST_LIMIT:
+                    break
 '''
 
 

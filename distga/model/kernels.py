@@ -280,6 +280,22 @@ def _fill_lane(x, dt, w, lane):
 
 
 @njit(cache=True)
+def road_table(wavelengths, dt, n_steps):
+    """``road_samples`` of every profile stacked: ``(r0, rh, qs, n_forced)`` with a
+    leading profile axis. Shared by every design; compute it once per problem."""
+    npro = wavelengths.shape[0]
+    r0 = np.zeros((npro, n_steps + 1, 2))
+    rh = np.zeros((npro, n_steps, 2))
+    qs = np.zeros((npro, n_steps + 1, 2))
+    nf = np.zeros(npro, dtype=np.int64)
+    for p in range(npro):
+        a, b, c, n = road_samples(wavelengths[p], dt, n_steps)
+        r0[p], rh[p], qs[p] = a, b, c
+        nf[p] = n
+    return r0, rh, qs, nf
+
+
+@njit(cache=True)
 def analyse_batch(X, wavelengths, dt, n_steps):
     """Analyse a batch of designs on every road profile.
 
@@ -294,22 +310,28 @@ def analyse_batch(X, wavelengths, dt, n_steps):
     peaks : (n, p, 6) maxima of the response channels (module docstring) [SI]
     ok : (n,) False where the integration diverged on any profile
     """
+    r0, rh, qs, nf = road_table(wavelengths, dt, n_steps)
+    return analyse_batch_on(X, r0, rh, qs, nf, dt)
+
+
+@njit(cache=True)
+def analyse_batch_on(X, r0, rh, qs, n_forced, dt):
+    """``analyse_batch`` on a precomputed ``road_table`` (the fast path for repeated calls)."""
     n = X.shape[0]
-    npro = wavelengths.shape[0]
+    npro = r0.shape[0]
+    n_steps = rh.shape[1]
     peaks = np.zeros((n, npro, NCHAN))
     ok = np.ones(n, dtype=np.bool_)
     if n == 0:
         return peaks, ok
     g2 = dt / 6.0 / _MT
-    roads = [road_samples(wavelengths[p], dt, n_steps) for p in range(npro)]
     w = np.zeros(ROWS * LANES)
     for start in range(0, n, LANES):
         for k in range(LANES):
             # pad the last block with copies of the last design
             _fill_lane(X[min(start + k, n - 1)], dt, w, k)
         for p in range(npro):
-            r0, rh, qs, n_forced = roads[p]
-            run_block(w, g2, r0, rh, qs, n_forced, n_steps)
+            run_block(w, g2, r0[p], rh[p], qs[p], n_forced[p], n_steps)
             for k in range(LANES):
                 d = start + k
                 if d >= n:

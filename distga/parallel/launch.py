@@ -15,8 +15,14 @@ import signal
 import sys
 import traceback
 
-_LAUNCHER_VARS = ("PMI_RANK", "PMI_SIZE", "PMIX_RANK", "OMPI_COMM_WORLD_SIZE", "MPI_LOCALRANKID",
-                  "HYDRA_CONTROL_FD")
+_LAUNCHER_VARS = (
+    "PMI_RANK",
+    "PMI_SIZE",
+    "PMIX_RANK",
+    "OMPI_COMM_WORLD_SIZE",
+    "MPI_LOCALRANKID",
+    "HYDRA_CONTROL_FD",
+)
 
 
 def launched_by_mpi() -> bool:

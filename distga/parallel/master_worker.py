@@ -25,6 +25,7 @@ master notices a stop request while it waits.
 
 from __future__ import annotations
 
+import os
 import time
 import traceback
 from collections import deque
@@ -38,6 +39,7 @@ from ..problems.base import Evaluation, Problem
 
 TAG_TASK, TAG_STOP, TAG_RESULT, TAG_ERROR = 11, 12, 13, 14
 LANES = 8
+SPIN_SECONDS = 0.05
 
 
 class RemoteError(RuntimeError):
@@ -50,14 +52,21 @@ class RemoteError(RuntimeError):
 
 
 def _poll(comm, source: int, tag: int, status, give_up: Callable[[], bool] | None = None) -> bool:
-    """Wait for a message; spin briefly, then sleep between probes. False if ``give_up``."""
+    """Wait for a message; False if ``give_up()`` turned true first.
+
+    Spins with ``sched_yield`` for ``SPIN_SECONDS`` (a free core answers at once, an
+    oversubscribed one runs its other ranks), then sleeps between probes with a
+    back-off up to 1 ms, so a long-idle rank costs no CPU.
+    """
     t0 = time.perf_counter()
     pause = 0.0
     while not comm.Iprobe(source=source, tag=tag, status=status):
         if give_up is not None and give_up():
             return False
-        if time.perf_counter() - t0 > 2e-3:
-            pause = min(2e-3, pause * 2 if pause else 5e-5)
+        if time.perf_counter() - t0 < SPIN_SECONDS:
+            os.sched_yield()
+        else:
+            pause = min(1e-3, pause * 2 if pause else 2e-5)
             time.sleep(pause)
     return True
 
@@ -67,15 +76,25 @@ def _pack(ev: Evaluation) -> np.ndarray:
 
 
 def _unpack(rows: np.ndarray, m: int, p: int) -> Evaluation:
-    return Evaluation(rows[:, 0].copy(), rows[:, 1 : 1 + m].copy(),
-                      rows[:, 1 + m : 1 + m + p].copy(), rows[:, 1 + m + p] != 0.0)
+    return Evaluation(
+        rows[:, 0].copy(),
+        rows[:, 1 : 1 + m].copy(),
+        rows[:, 1 + m : 1 + m + p].copy(),
+        rows[:, 1 + m + p] != 0.0,
+    )
 
 
 class MasterWorkerEvaluator:
     """Rank 0's evaluator: ``analyse(designs)`` spread over every rank of ``comm``."""
 
-    def __init__(self, problem: Problem, comm, master_share: float = 1.0,
-                 chunking: str = "dynamic", stop_requested: Callable[[], bool] | None = None):
+    def __init__(
+        self,
+        problem: Problem,
+        comm,
+        master_share: float = 1.0,
+        chunking: str = "dynamic",
+        stop_requested: Callable[[], bool] | None = None,
+    ):
         self.problem = problem
         self.comm = comm
         self.n_ranks = comm.Get_size()
@@ -255,7 +274,7 @@ def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) ->
             comm.Send(np.frombuffer(text.encode(), dtype=np.uint8), dest=0, tag=TAG_ERROR)
             # wait (bounded) for the master's stop; it ends the job
             deadline = time.perf_counter() + 30.0
-            if _poll(comm, 0, TAG_STOP, status, give_up=lambda: time.perf_counter() > deadline):
+            if _poll(comm, 0, TAG_STOP, status, give_up=lambda d=deadline: time.perf_counter() > d):
                 buf = np.empty(1)
                 comm.Recv(buf, source=0, tag=TAG_STOP)
                 return int(buf[0]) or 1

@@ -41,9 +41,7 @@ class Evaluation:
         )
 
     @staticmethod
-    def concatenate(
-        parts: Sequence[Evaluation], n_constraints: int, n_peaks: int
-    ) -> Evaluation:
+    def concatenate(parts: Sequence[Evaluation], n_constraints: int, n_peaks: int) -> Evaluation:
         if not parts:
             return Evaluation(
                 np.zeros(0), np.zeros((0, n_constraints)), np.zeros((0, n_peaks)), np.zeros(0, bool)

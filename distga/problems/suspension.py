@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from ..model import analyse_batch, params
+from ..model import analyse_batch_on, params, road_table
 from .base import Evaluation, check_designs
 
 VARIANTS = ("active", "passive")
@@ -91,7 +91,7 @@ class SuspensionProblem:
             table[name] = (lo, hi)
         self.lower = np.array([table[n][0] for n in self.names])
         self.upper = np.array([table[n][1] for n in self.names])
-        self._wavelengths = np.array(params.LAMBDAS)
+        self._roads = road_table(np.array(params.LAMBDAS), self.dt, self.n_steps)
 
     @property
     def n_var(self) -> int:
@@ -119,7 +119,7 @@ class SuspensionProblem:
         X = check_designs(X, self.names)
         full = self.full_designs(X)
         for _ in range(self.repeat):
-            chans, ok = analyse_batch(full, self._wavelengths, self.dt, self.n_steps)
+            chans, ok = analyse_batch_on(full, *self._roads, self.dt)
         worst = chans.max(axis=1)  # (n, 6) maxima over the profiles
         constraints = worst - _LIMITS
         objective = worst[:, 0].copy()

@@ -4,6 +4,24 @@ Only this package imports h5py. See ``hdf5`` for the layout and the file-safety
 mechanism.
 """
 
-from .hdf5 import FORMAT, FORMAT_VERSION, STATUSES, RunLogError, RunReader, RunWriter, repair
+from .hdf5 import (
+    FORMAT,
+    FORMAT_VERSION,
+    STATUSES,
+    RunLogError,
+    RunReader,
+    RunWriter,
+    library_versions,
+    repair,
+)
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "STATUSES", "RunLogError", "RunReader", "RunWriter", "repair"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "STATUSES",
+    "RunLogError",
+    "RunReader",
+    "RunWriter",
+    "library_versions",
+    "repair",
+]

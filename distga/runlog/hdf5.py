@@ -62,12 +62,35 @@ _TIMING = ("rank_busy", "rank_comm", "rank_idle", "rank_designs")
 _MIGRATION_FIELDS = ("generation", "source", "target", "objective")
 
 
+def library_versions() -> dict[str, str]:
+    return {"h5py": h5py.__version__, "hdf5": h5py.version.hdf5_version}
+
+
 class RunLogError(Exception):
     """A run log that cannot be used: missing, foreign, truncated or inconsistent."""
 
 
-def _chunk(shape):
-    return (1, *shape[1:])
+class _Rows:
+    """Fast row appends to a dataset whose first axis is the generation (low-level h5py)."""
+
+    __slots__ = ("ds", "tail", "dtype", "mspace", "length")
+
+    def __init__(self, ds: h5py.Dataset) -> None:
+        self.ds = ds
+        self.tail = ds.shape[1:]
+        self.dtype = ds.dtype
+        self.mspace = h5py.h5s.create_simple((1, *self.tail))
+        self.length = ds.shape[0]
+
+    def put(self, row: int, value) -> None:
+        dsid = self.ds.id
+        if row >= self.length:
+            dsid.set_extent((row + 1, *self.tail))
+            self.length = row + 1
+        fspace = dsid.get_space()
+        fspace.select_hyperslab((row, *(0 for _ in self.tail)), (1, *self.tail))
+        arr = np.ascontiguousarray(value, dtype=self.dtype).reshape((1, *self.tail))
+        dsid.write(self.mspace, fspace, arr)
 
 
 class RunWriter:
@@ -99,8 +122,9 @@ class RunWriter:
         mode = "w" if overwrite else "w-"
         self.f = h5py.File(self.path, mode, libver="latest")
         try:
-            self._create(attrs, n_islands, population, genome_length, n_var,
-                         n_constraints, n_peaks, n_ranks)
+            self._create(
+                attrs, n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks
+            )
         except BaseException:
             self.f.close()
             raise
@@ -117,8 +141,9 @@ class RunWriter:
         self.f.swmr_mode = True
         return self
 
-    def _create(self, attrs, n_islands, population, genome_length, n_var, n_constraints,
-                n_peaks, n_ranks):
+    def _create(
+        self, attrs, n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks
+    ):
         f = self.f
         f.attrs["format"] = FORMAT
         f.attrs["format_version"] = FORMAT_VERSION
@@ -129,32 +154,60 @@ class RunWriter:
         f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         for k, v in attrs.items():
             f.attrs[k] = v
-        dims = {"P": population, "L": genome_length, "V": n_var, "M": n_constraints,
-                "K": n_peaks, "": None}
+        dims = {
+            "P": population,
+            "L": genome_length,
+            "V": n_var,
+            "M": n_constraints,
+            "K": n_peaks,
+            "": None,
+        }
         for i in range(n_islands):
             g = f.create_group(f"populations/{i}")
             for name, (key, dtype, comp) in _PER_GENERATION.items():
                 tail = tuple(dims[c] for c in key)
-                g.create_dataset(name, shape=(0, *tail), maxshape=(None, *tail),
-                                 chunks=(64,) if not tail else (1, *tail),
-                                 dtype=dtype, compression=comp)
+                g.create_dataset(
+                    name,
+                    shape=(0, *tail),
+                    maxshape=(None, *tail),
+                    chunks=(64,) if not tail else (1, *tail),
+                    dtype=dtype,
+                    compression=comp,
+                )
         t = f.create_group("timing")
         for name in _TIMING:
-            t.create_dataset(name, shape=(0, n_ranks), maxshape=(None, n_ranks),
-                             chunks=(64, n_ranks),
-                             dtype=np.int64 if name == "rank_designs" else np.float64)
-        t.create_dataset("master_overhead", shape=(0,), maxshape=(None,), chunks=(64,), dtype=np.float64)
+            t.create_dataset(
+                name,
+                shape=(0, n_ranks),
+                maxshape=(None, n_ranks),
+                chunks=(64, n_ranks),
+                dtype=np.int64 if name == "rank_designs" else np.float64,
+            )
+        t.create_dataset(
+            "master_overhead", shape=(0,), maxshape=(None,), chunks=(64,), dtype=np.float64
+        )
         b = f.create_group("best")
         b.create_dataset("design", data=np.full(n_var, np.nan))
         b.create_dataset("genome", data=np.zeros(genome_length, np.uint8))
         b.create_dataset("constraints", data=np.full(n_constraints, np.nan))
         b.create_dataset("peaks", data=np.full(n_peaks, np.nan))
-        for name, dtype in (("objective", np.float64), ("fitness", np.float64),
-                            ("generation", np.int64), ("population", np.int64),
-                            ("feasible", np.bool_)):
+        for name, dtype in (
+            ("objective", np.float64),
+            ("fitness", np.float64),
+            ("generation", np.int64),
+            ("population", np.int64),
+            ("feasible", np.bool_),
+        ):
             b.create_dataset(name, data=np.zeros((), dtype))
-        mig = np.dtype([("generation", np.int64), ("source", np.int64), ("target", np.int64),
-                        ("objective", np.float64), ("genome", np.uint8, (genome_length,))])
+        mig = np.dtype(
+            [
+                ("generation", np.int64),
+                ("source", np.int64),
+                ("target", np.int64),
+                ("objective", np.float64),
+                ("genome", np.uint8, (genome_length,)),
+            ]
+        )
         f.create_dataset("migrations", shape=(0,), maxshape=(None,), chunks=(256,), dtype=mig)
         self._bind()
         f.flush()
@@ -166,27 +219,23 @@ class RunWriter:
         self.timing = f["timing"]
         self.best = f["best"]
         self.migrations = f["migrations"]
-        self._datasets = [d for g in self.pops for d in g.values()]
-        self._datasets += list(self.timing.values()) + list(self.best.values())
-        self._datasets.append(self.migrations)
-
-    @staticmethod
-    def _put(ds, row: int, value) -> None:
-        if ds.shape[0] <= row:
-            ds.resize(row + 1, axis=0)
-        ds[row] = value
+        self._pop_rows = [{name: _Rows(g[name]) for name in _PER_GENERATION} for g in self.pops]
+        self._timing_rows = {name: _Rows(ds) for name, ds in self.timing.items()}
+        self._best = {name: ds for name, ds in self.best.items()}
 
     def append_population(self, island: int, row: int, data: dict) -> None:
         """Write generation ``row`` (0-based) of population ``island``; not yet committed."""
-        g = self.pops[island]
+        rows = self._pop_rows[island]
         for name in _PER_GENERATION:
-            self._put(g[name], row, data[name])
+            rows[name].put(row, data[name])
 
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
-        for name, values in (("rank_busy", timing.busy), ("rank_comm", timing.comm),
-                             ("rank_idle", timing.idle), ("rank_designs", timing.designs)):
-            self._put(self.timing[name], row, values)
-        self._put(self.timing["master_overhead"], row, master_overhead)
+        t = self._timing_rows
+        t["rank_busy"].put(row, timing.busy)
+        t["rank_comm"].put(row, timing.comm)
+        t["rank_idle"].put(row, timing.idle)
+        t["rank_designs"].put(row, timing.designs)
+        t["master_overhead"].put(row, master_overhead)
 
     def append_migrations(self, records: list[tuple]) -> None:
         """Append migrations ``(generation, source, target, objective, genome)``."""
@@ -202,12 +251,16 @@ class RunWriter:
 
     def set_best(self, **values) -> None:
         for k, v in values.items():
-            self.best[k][...] = v
+            ds = self._best[k]
+            ds.id.write(h5py.h5s.ALL, h5py.h5s.ALL, np.ascontiguousarray(v, dtype=ds.dtype))
 
     def commit(self, generations: int) -> None:
-        """Flush every dataset, then bump the ``generations`` marker and flush the file."""
-        for d in self._datasets:
-            d.flush()
+        """Flush the generation's data, then bump the ``generations`` marker and flush again.
+
+        The first flush puts every row on disk before the marker that makes
+        readers trust them; the second puts the marker on disk.
+        """
+        self.f.flush()
         self.f.attrs["generations"] = generations
         self.f.flush()
         self.generations = generations
@@ -261,8 +314,10 @@ class RunReader:
                 g = self.f[f"populations/{i}"]
                 for name in _PER_GENERATION:
                     if g[name].shape[0] < self.generations:
-                        raise RunLogError(f"{self.path}: dataset {g[name].name} shorter than "
-                                          f"the {self.generations} committed generations")
+                        raise RunLogError(
+                            f"{self.path}: dataset {g[name].name} shorter than "
+                            f"the {self.generations} committed generations"
+                        )
         except RunLogError:
             self.f.close()
             raise

@@ -1,0 +1,89 @@
+"""``distga bench``: analyses per second per core of the half-car kernel.
+
+Prints, for each batch size, the fast kernel's analyses per second (both
+profiles, every constraint) beside the plain stepping RK4 reference measured
+in the same process, and their ratio; then the cold (empty numba cache) and
+warm (cache filled) process start to first result. Figures are the best of
+several repeats, so a noisy machine shows its quiet moments.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+_FIRST_RESULT = (
+    "import time, numpy as np; t0 = time.perf_counter();"
+    "from distga.problems import SuspensionProblem;"
+    "p = SuspensionProblem('active'); p.evaluate(((p.lower + p.upper) / 2)[None]);"
+    "print(time.perf_counter() - t0)"
+)
+
+
+def _rate(fn, n_designs: int, min_seconds: float) -> float:
+    """Best designs-per-second of ``fn`` over repeats lasting ``min_seconds`` in all."""
+    best = 0.0
+    spent = 0.0
+    reps = 0
+    while spent < min_seconds or reps < 3:
+        t0 = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - t0
+        spent += dt
+        reps += 1
+        best = max(best, n_designs / dt)
+    return best
+
+
+def _start_time(cache_dir: str) -> float:
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", _FIRST_RESULT], env=env, check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
+def measure(batches=(1, 64, 1024), min_seconds: float = 1.0, starts: bool = True) -> dict:
+    from .model import params, reference_peaks
+    from .problems import SuspensionProblem
+
+    p = SuspensionProblem("active")
+    rng = np.random.default_rng(0)
+    X = p.lower + (p.upper - p.lower) * rng.random((max(batches), p.n_var))
+    p.evaluate(X[:1])
+    wl = params.LAMBDAS
+
+    def reference(x):
+        for lam in wl:
+            reference_peaks(x, lam, p.dt, p.n_steps)
+
+    reference(X[0])
+    n_ref = 16
+    ref = _rate(lambda: [reference(x) for x in X[:n_ref]], n_ref, min_seconds)
+    out = {"reference": ref, "fast": {}}
+    for b in batches:
+        out["fast"][b] = _rate(lambda b=b: p.evaluate(X[:b]), b, min_seconds)
+    if starts:
+        with tempfile.TemporaryDirectory() as d:
+            out["cold_start"] = _start_time(d)
+            out["warm_start"] = _start_time(d)
+    return out
+
+
+def run_bench(batches, min_seconds: float) -> int:
+    r = measure(tuple(batches), min_seconds)
+    print(f"plain reference RK4: {r['reference']:10.0f} analyses/s/core")
+    for b, v in r["fast"].items():
+        print(
+            f"fast kernel, batch {b:5d}: {v:10.0f} analyses/s/core   "
+            f"{v / r['reference']:6.1f}x the reference"
+        )
+    print(
+        f"process start to first result: cold {r['cold_start']:.2f} s (empty numba cache), "
+        f"warm {r['warm_start']:.2f} s"
+    )
+    return 0
