@@ -12,6 +12,7 @@ import argparse
 import os
 import signal
 import sys
+import time
 import traceback
 from pathlib import Path
 
@@ -145,25 +146,41 @@ def prepare_run(args) -> tuple:
 class StopFlag:
     """Set by SIGTERM, SIGUSR1 or SIGINT; a second signal ends the process at once."""
 
+    #: a repeat within this many seconds is the same request (a scheduler and an
+    #: MPI launcher often both deliver the time-limit signal)
+    DEBOUNCE_SECONDS = 1.0
+
     def __init__(self) -> None:
         self.count = 0
+        self.first = 0.0
 
     def __call__(self) -> bool:
         return self.count > 0
 
     def handler(self, signum, frame) -> None:
+        now = time.monotonic()
+        if self.count and now - self.first < self.DEBOUNCE_SECONDS:
+            return
         self.count += 1
         if self.count > 1:
             os._exit(128 + signum)
+        self.first = now
         print(
             f"distga: signal {signal.Signals(signum).name}: stopping after this generation",
             file=sys.stderr,
             flush=True,
         )
 
-    def install(self) -> None:
-        for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
-            signal.signal(s, self.handler)
+    SIGNALS = (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT)
+
+    def install(self) -> dict:
+        """Install the handlers; returns the previous ones (for ``restore``)."""
+        return {s: signal.signal(s, self.handler) for s in self.SIGNALS}
+
+    @staticmethod
+    def restore(previous: dict) -> None:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def cmd_info(args) -> int:
@@ -247,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
 def run_job(job, out: Path, resume: bool, args, evaluator) -> int:
     """Run on this process (rank 0); returns the exit code."""
     stop = StopFlag()
-    stop.install()
+    previous = stop.install()
     evaluator.stop_requested = stop
     runner = Runner(
         job,
@@ -267,4 +284,6 @@ def run_job(job, out: Path, resume: bool, args, evaluator) -> int:
     except Exception:
         traceback.print_exc()
         return 1
+    finally:
+        StopFlag.restore(previous)
     return EXIT_INTERRUPTED if result.status == "interrupted" else 0

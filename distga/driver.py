@@ -257,6 +257,11 @@ class Runner:
         compile_seconds = self.evaluator.warm_up()
         if resume:
             with RunReader(self.out) as reader:
+                fresh = reader.generations == 0
+            if fresh:  # killed before its first generation: start it again
+                resume, self.overwrite = False, True
+        if resume:
+            with RunReader(self.out) as reader:
                 last = self._restore(reader, rng)
                 status = reader.status
             if (

@@ -51,19 +51,28 @@ def library_version() -> str:
 
 
 def _fault_hook():
-    """``DISTGA_TEST_FAULT=RANK:TASK`` makes that worker raise before its TASK-th analysis."""
-    spec = os.environ.get("DISTGA_TEST_FAULT")
-    if not spec:
-        return None
-    rank_s, _, task_s = spec.partition(":")
+    """Test hooks for fault cases, set by environment variables:
+
+    ``DISTGA_TEST_FAULT=RANK:TASK`` makes that worker raise before its TASK-th
+    analysis; ``DISTGA_TEST_KILL=RANK:TASK`` makes it SIGKILL itself instead.
+    """
     from mpi4py import MPI
 
-    if MPI.COMM_WORLD.Get_rank() != int(rank_s):
+    rank = MPI.COMM_WORLD.Get_rank()
+    hooks = []
+    for var in ("DISTGA_TEST_FAULT", "DISTGA_TEST_KILL"):
+        rank_s, _, task_s = os.environ.get(var, "").partition(":")
+        if rank_s and int(rank_s) == rank:
+            hooks.append((var, int(task_s or 0)))
+    if not hooks:
         return None
 
     def fault(n_tasks: int) -> None:
-        if n_tasks >= int(task_s or 0):
-            raise RuntimeError(f"injected test fault on rank {rank_s} at task {n_tasks}")
+        for var, at in hooks:
+            if n_tasks >= at:
+                if var == "DISTGA_TEST_KILL":
+                    os.kill(os.getpid(), signal.SIGKILL)
+                raise RuntimeError(f"injected test fault on rank {rank} at task {n_tasks}")
 
     return fault
 

@@ -288,9 +288,16 @@ def _open_read(path) -> h5py.File:
         raise RunLogError(f"{p}: not an HDF5 file (or truncated)")
     try:
         f = h5py.File(p, "r", swmr=True, locking=False)
-    except OSError as e:
-        raise RunLogError(f"{p}: cannot be opened as a run log ({e})") from None
-    if f.attrs.get("format") != FORMAT:
+    except (OSError, RuntimeError, ValueError) as e:
+        raise RunLogError(
+            f"{p}: cannot be opened as a run log, truncated or corrupt ({e})"
+        ) from None
+    try:
+        fmt = f.attrs.get("format")
+    except (OSError, RuntimeError, ValueError) as e:
+        f.close()
+        raise RunLogError(f"{p}: truncated or corrupt HDF5 file ({e})") from None
+    if fmt != FORMAT:
         f.close()
         raise RunLogError(f"{p}: not a distga run log (attribute 'format' is not {FORMAT!r})")
     return f
@@ -321,9 +328,9 @@ class RunReader:
         except RunLogError:
             self.f.close()
             raise
-        except (KeyError, OSError, ValueError) as e:
+        except (KeyError, OSError, RuntimeError, ValueError) as e:
             self.f.close()
-            raise RunLogError(f"{self.path}: inconsistent run log ({e})") from None
+            raise RunLogError(f"{self.path}: truncated or inconsistent run log ({e})") from None
 
     def __enter__(self) -> RunReader:
         return self

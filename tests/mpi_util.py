@@ -1,0 +1,54 @@
+"""Launch real ``mpiexec`` subprocesses with a timeout (so a hang fails instead of freezing)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def mpiexec() -> list[str]:
+    """The mpiexec of this environment (the MPI wheel's), with the flags it needs."""
+    exe = os.environ.get("DISTGA_TEST_MPIEXEC") or str(BIN / "mpiexec")
+    if not Path(exe).exists():
+        exe = shutil.which("mpiexec") or exe
+    out = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=30)
+    if "Open MPI" in out.stdout + out.stderr or "OpenRTE" in out.stdout + out.stderr:
+        return [exe, "--allow-run-as-root", "--oversubscribe"]
+    return [exe]
+
+
+def distga_cmd() -> list[str]:
+    return [sys.executable, "-m", "distga"]
+
+
+def run(
+    args: list[str],
+    n: int | None = None,
+    timeout: float = 240,
+    env: dict | None = None,
+    cwd: Path | None = None,
+) -> subprocess.CompletedProcess:
+    """``distga ARGS`` on ``n`` MPI ranks (``None``: no mpiexec at all)."""
+    cmd = distga_cmd() + args
+    if n is not None:
+        cmd = mpiexec() + ["-n", str(n)] + cmd
+    full_env = dict(os.environ, PYTHONUNBUFFERED="1")
+    full_env.update(env or {})
+    return subprocess.run(
+        cmd, capture_output=True, text=True, timeout=timeout, env=full_env, cwd=cwd or REPO
+    )
+
+
+def run_python(code: str, n: int, timeout: float = 240, env: dict | None = None):
+    cmd = mpiexec() + ["-n", str(n), sys.executable, "-c", code]
+    full_env = dict(os.environ, PYTHONUNBUFFERED="1", DISTGA_MPI="1")
+    full_env.update(env or {})
+    return subprocess.run(
+        cmd, capture_output=True, text=True, timeout=timeout, env=full_env, cwd=REPO
+    )

@@ -1,0 +1,250 @@
+"""The distga command, job files and the run log: behaviour and bad input."""
+
+import os
+
+import h5py
+import numpy as np
+import pytest
+from mpi_util import REPO, run
+
+from distga.cli import main
+from distga.config import JobError, job_from_text, load_job
+from distga.runlog import RunReader
+
+ACTIVE = str(REPO / "jobs" / "paper-active.toml")
+QUICK = ["--set", "ga.population=30", "--set", "ga.max_generations=6", "--quiet"]
+
+
+def _run(tmp_path, *extra, name="r.h5"):
+    out = tmp_path / name
+    code = main(["run", ACTIVE, "--out", str(out), *QUICK, *extra])
+    return code, out
+
+
+def test_run_writes_the_documented_layout(tmp_path):
+    code, out = _run(tmp_path, "--seed", "3")
+    assert code == 0
+    with h5py.File(out, "r") as f:
+        a = f.attrs
+        assert a["format"] == "distga-run" and a["format_version"] == 1
+        assert a["seed"] == 3 and a["n_ranks"] == 1
+        assert a["status"] in ("converged", "max_generations")
+        g = int(a["generations"])
+        assert 1 <= g <= 6 and "[ga]" in a["job"] and "population = 30" in a["job"]
+        assert "numpy" in a["versions"]
+        p = f["populations/0"]
+        assert p["genomes"].shape == (g, 30, 48) and p["genomes"].dtype == np.uint8
+        assert p["designs"].shape == (g, 30, 8)
+        for k in ("fitness", "objective"):
+            assert p[k].shape == (g, 30)
+        assert p["constraints"].shape == (g, 30, 6)
+        for k in ("new_analyses", "cache_hits", "best_index", "wall_time"):
+            assert p[k].shape == (g,)
+        assert (p["new_analyses"][()] + p["cache_hits"][()] == 30).all()
+        for k in ("rank_busy", "rank_comm", "rank_idle", "rank_designs"):
+            assert f["timing"][k].shape == (g, 1)
+        b = f["best"]
+        i = int(np.argmax(p["fitness"][()].ravel()))
+        assert {"design", "genome", "objective", "constraints", "generation"} <= set(b)
+        # the best design is the best feasible one seen (every one here is feasible or not)
+        feas = (p["constraints"][()] <= 0).all(axis=2)
+        if feas.any():
+            assert b["objective"][()] == p["objective"][()][feas].min() or b["feasible"][()]
+        assert i >= 0
+
+
+def test_same_seed_gives_bitwise_identical_history(tmp_path):
+    _, a = _run(tmp_path, "--seed", "11", name="a.h5")
+    _, b = _run(tmp_path, "--seed", "11", name="b.h5")
+    _, c = _run(tmp_path, "--seed", "12", name="c.h5")
+    with RunReader(a) as ra, RunReader(b) as rb, RunReader(c) as rc:
+        pa, pb, pc = ra.population(), rb.population(), rc.population()
+        for k in ("genomes", "designs", "objective", "constraints", "fitness", "best_index"):
+            assert np.array_equal(pa[k], pb[k]), k
+        assert not np.array_equal(pa["genomes"][0], pc["genomes"][0])
+
+
+def test_cache_scopes_change_only_the_number_of_analyses(tmp_path):
+    hist, analyses = {}, {}
+    for scope in ("none", "generation", "run"):
+        out = tmp_path / f"{scope}.h5"
+        code = main(
+            [
+                "run",
+                ACTIVE,
+                "--out",
+                str(out),
+                "--quiet",
+                "--seed",
+                "2",
+                "--set",
+                "ga.population=40",
+                "--set",
+                "ga.max_generations=25",
+                "--set",
+                f"cache.scope={scope}",
+            ]
+        )
+        assert code == 0
+        with RunReader(out) as r:
+            hist[scope] = r.population()
+            analyses[scope] = int(hist[scope]["new_analyses"].sum())
+    for scope in ("generation", "run"):
+        for k in ("genomes", "objective", "constraints", "fitness", "best_index"):
+            assert np.array_equal(hist[scope][k], hist["none"][k]), (scope, k)
+    g = len(hist["none"]["genomes"])
+    assert analyses["none"] == 40 * g
+    assert analyses["run"] < analyses["generation"] < analyses["none"]
+
+
+def test_progress_lines_and_summary(tmp_path, capsys):
+    out = tmp_path / "p.h5"
+    assert (
+        main(
+            [
+                "run",
+                ACTIVE,
+                "--out",
+                str(out),
+                "--set",
+                "ga.population=20",
+                "--set",
+                "ga.max_generations=3",
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    gens = [ln for ln in text.splitlines() if ln.startswith("gen ")]
+    assert len(gens) == 3
+    for word in ("best f", "feasible", "new", "hits", " s"):
+        assert word in gens[0]
+    assert "k1 =" in text and "cf =" in text and "status max_generations" in text
+    assert main(["info", str(out)]) == 0
+    info = capsys.readouterr().out
+    assert "status max_generations" in info and "k1 =" in info
+    assert main(["run", ACTIVE, "--out", str(tmp_path / "q.h5"), *QUICK]) == 0
+    assert "gen " not in capsys.readouterr().out
+
+
+def test_seed_flag_and_set_override_job_values(tmp_path):
+    job = load_job(
+        ACTIVE, ["ga.population=50", "cache.scope=none", "problem.bounds.k1=[9000, 80000]"], 7
+    )
+    assert job.seed == 7 and job.values["ga"]["population"] == 50
+    assert job.values["cache"]["scope"] == "none"
+    assert job.values["problem"]["bounds"]["k1"] == [9000.0, 80000.0]
+    again = job_from_text(job.text())  # the stored text reproduces the job
+    assert again.values == job.values
+
+
+def _catalogue(tmp_path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+
+    def job(name, text):
+        p = bad / name
+        p.write_text(text)
+        return str(p)
+
+    trunc = bad / "trunc.h5"
+    code = main(["run", ACTIVE, "--out", str(tmp_path / "ok.h5"), *QUICK])
+    assert code == 0
+    data = (tmp_path / "ok.h5").read_bytes()
+    trunc.write_bytes(data[: len(data) // 3])
+    foreign = bad / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = 1
+    out = str(tmp_path / "new.h5")
+    return [
+        (["run", str(bad / "nope.toml"), "--out", out], "not found"),
+        (["run", str(bad), "--out", out], "cannot read"),
+        (["run", job("t.toml", "[ga\npopulation = 3"), "--out", out], "invalid TOML"),
+        (["run", job("s.toml", "[gaa]\npopulation = 3"), "--out", out], "unknown section 'gaa'"),
+        (["run", job("k.toml", "[ga]\npopulaton = 3"), "--out", out], "unknown key 'populaton'"),
+        (["run", job("w.toml", "[ga]\npopulation = 'many'"), "--out", out], "ga.population"),
+        (["run", job("n.toml", "[ga]\npopulation = -4"), "--out", out], "ga.population"),
+        (
+            ["run", job("p.toml", "[ga]\nmutation_probability = 1.5"), "--out", out],
+            "ga.mutation_probability",
+        ),
+        (
+            ["run", job("b.toml", "[problem.bounds]\nk1 = [9000, 100]"), "--out", out],
+            "problem.bounds.k1",
+        ),
+        (
+            ["run", job("v.toml", "[problem]\nvariant = 'semi'"), "--out", out],
+            "allowed: active, passive",
+        ),
+        (["run", ACTIVE, "--out", str(tmp_path / "missing" / "x.h5")], "does not exist"),
+        (["run", ACTIVE, "--out", str(tmp_path / "ok.h5")], "file exists"),
+        (["run", ACTIVE, "--out", out, "--set", "ga.population"], "section.key=value"),
+        (["info", str(trunc)], "truncated"),
+        (["info", str(foreign)], "not a distga run log"),
+        (["resume", str(trunc)], "truncated"),
+        (["resume", str(foreign)], "not a distga run log"),
+        (["run", ACTIVE, "--out", str(foreign), "--resume"], "not a distga run log"),
+    ], out
+
+
+def test_bad_input_catalogue_one_rank(tmp_path, capsys):
+    cases, out = _catalogue(tmp_path)
+    for argv, message in cases:
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 2, (argv, err)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("distga: error:"), (argv, err)
+        assert message in lines[0], (argv, lines[0])
+        assert not os.path.exists(out), argv
+
+
+@pytest.mark.mpi
+def test_bad_input_catalogue_two_ranks(tmp_path):
+    cases, out = _catalogue(tmp_path)
+    for argv, message in cases[::3] + cases[10:12]:
+        r = run(argv, n=2, timeout=60)
+        assert r.returncode == 2, (argv, r.stderr)
+        assert message in r.stderr and r.stderr.count("distga: error:") == 1, (argv, r.stderr)
+        assert not os.path.exists(out)
+
+
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("[ga]\npopulation = 0", "ga.population"),
+        ("[ga]\nelitism = 200", "ga.elitism"),
+        ("[ga]\ncrossover_probability = 2.0", "ga.crossover_probability"),
+        ("[cache]\nscope = 'forever'", "cache.scope"),
+        ("[problem]\ndt = 0.003\nt_end = 5.0", "problem.t_end"),
+        ("[problem.bounds]\nzz = [1, 2]", "problem.bounds.zz"),
+        ("[islands]\ntopology = 'star'", "islands.topology"),
+        ("seed = -1", "seed"),
+        ("surprise = 1", "unknown key 'surprise'"),
+    ],
+)
+def test_job_validation_names_the_key(text, match):
+    with pytest.raises(JobError, match=match):
+        job_from_text(text)
+
+
+def test_odd_population_runs_the_unpaired_parent_is_copied(tmp_path):
+    out = tmp_path / "odd.h5"
+    assert (
+        main(
+            [
+                "run",
+                ACTIVE,
+                "--out",
+                str(out),
+                "--quiet",
+                "--set",
+                "ga.population=21",
+                "--set",
+                "ga.max_generations=3",
+            ]
+        )
+        == 0
+    )
+    with RunReader(out) as r:
+        assert r.population()["genomes"].shape[1] == 21

@@ -1,0 +1,149 @@
+"""The MPI master/worker layer, run with real mpiexec in subprocesses."""
+
+import time
+
+import h5py
+import numpy as np
+import pytest
+from mpi_util import REPO, run, run_python
+
+pytestmark = pytest.mark.mpi
+
+JOB = str(REPO / "jobs" / "paper-active.toml")
+SMALL = ["--set", "ga.population=40", "--set", "ga.max_generations=12", "--quiet"]
+
+
+def _history(path):
+    with h5py.File(path, "r") as f:
+        p = f["populations/0"]
+        return {
+            k: p[k][()]
+            for k in ("genomes", "designs", "objective", "constraints", "fitness", "best_index")
+        } | {
+            "best": f["best/design"][()],
+            "n_ranks": f.attrs["n_ranks"],
+            "lib": f.attrs["mpi_library"],
+            "status": f.attrs["status"],
+            "rank_designs": f["timing/rank_designs"][()],
+            "new": p["new_analyses"][()],
+        }
+
+
+def test_same_history_on_1_2_3_4_ranks(tmp_path):
+    hist = {}
+    for n in (None, 2, 3, 4):
+        out = tmp_path / f"r{n}.h5"
+        r = run(["run", JOB, "--out", str(out), "--seed", "5"] + SMALL, n=n)
+        assert r.returncode == 0, r.stderr
+        hist[n] = _history(out)
+    ref = hist[None]
+    assert ref["n_ranks"] == 1
+    for n in (2, 3, 4):
+        h = hist[n]
+        assert h["n_ranks"] == n and "MPI" in h["lib"]
+        for k in (
+            "genomes",
+            "designs",
+            "objective",
+            "constraints",
+            "fitness",
+            "best_index",
+            "best",
+        ):
+            assert np.array_equal(h[k], ref[k]), (n, k)
+        # cache hits never reach a worker: analyses done == new analyses
+        assert h["rank_designs"].sum() == h["new"].sum()
+        assert (h["rank_designs"].sum(axis=1) == h["new"]).all()
+        assert h["rank_designs"][:, 1:].sum() > 0  # the workers did work
+
+
+SERIAL_VS_MPI = """
+import numpy as np
+from mpi4py import MPI
+from distga.problems import SuspensionProblem
+from distga.parallel import MasterWorkerEvaluator, serve
+comm = MPI.COMM_WORLD
+p = SuspensionProblem("{variant}")
+if comm.rank == 0:
+    rng = np.random.default_rng(9)
+    X = p.lower + (p.upper - p.lower) * rng.random((157, p.n_var))
+    for chunking in ("dynamic", "static"):
+        ev = MasterWorkerEvaluator(p, comm, chunking=chunking)
+        if chunking == "dynamic":
+            ev.warm_up()
+        a = ev.analyse(X)
+        b = p.evaluate(X)
+        assert np.array_equal(a.objective, b.objective), chunking
+        assert np.array_equal(a.constraints, b.constraints), chunking
+        assert np.array_equal(a.peaks, b.peaks) and np.array_equal(a.diverged, b.diverged)
+        assert ev.timing.designs.sum() == 157 and ev.timing.designs[1:].sum() > 0
+    ev.close(0)
+    print("AGREE")
+else:
+    serve(p, comm)
+"""
+
+
+@pytest.mark.parametrize("variant", ["active", "passive"])
+def test_serial_and_mpi_evaluation_agree_bitwise(variant):
+    r = run_python(SERIAL_VS_MPI.format(variant=variant), 3)
+    assert r.returncode == 0, r.stderr
+    assert "AGREE" in r.stdout
+
+
+def test_exception_on_a_worker_ends_the_job(tmp_path):
+    out = tmp_path / "f.h5"
+    t0 = time.monotonic()
+    r = run(
+        ["run", JOB, "--out", str(out)] + SMALL, n=2, timeout=60, env={"DISTGA_TEST_FAULT": "1:3"}
+    )
+    assert time.monotonic() - t0 < 30
+    assert r.returncode != 0
+    assert "injected test fault on rank 1" in r.stderr and "Traceback" in r.stderr
+    with h5py.File(out, "r", swmr=True) as f:
+        assert f.attrs["status"] == "failed"
+        assert f.attrs["generations"] >= 1  # completed generations are kept
+        assert "rank 1" in f.attrs["stop_reason"]
+
+
+def test_unwritable_out_path_fails_fast_on_every_rank(tmp_path):
+    t0 = time.monotonic()
+    r = run(["run", JOB, "--out", str(tmp_path / "missing" / "x.h5")] + SMALL, n=2, timeout=60)
+    assert time.monotonic() - t0 < 30
+    assert r.returncode == 2
+    assert "does not exist" in r.stderr
+    assert not (tmp_path / "missing").exists()
+
+
+def test_worker_killed_mid_run_ends_the_job(tmp_path):
+    out = tmp_path / "k.h5"
+    t0 = time.monotonic()
+    r = run(
+        ["run", JOB, "--out", str(out)] + SMALL, n=3, timeout=60, env={"DISTGA_TEST_KILL": "2:4"}
+    )
+    assert time.monotonic() - t0 < 30
+    assert r.returncode != 0
+    with h5py.File(out, "r", swmr=True) as f:
+        assert f.attrs["generations"] >= 1
+
+
+COLD_CACHE = """
+import numpy as np
+from mpi4py import MPI
+from distga.problems import SuspensionProblem
+comm = MPI.COMM_WORLD
+p = SuspensionProblem("active")
+x = ((p.lower + p.upper) / 2)[None]
+e = p.evaluate(x)
+allf = comm.gather(e.objective[0], root=0)
+if comm.rank == 0:
+    assert allf[0] == allf[1] and np.isfinite(allf[0])
+    print("COLD_OK", allf[0])
+"""
+
+
+def test_two_ranks_with_a_cold_numba_cache(tmp_path):
+    r = run_python(COLD_CACHE, 2, env={"NUMBA_CACHE_DIR": str(tmp_path / "nc")}, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "COLD_OK" in r.stdout
+    assert any((tmp_path / "nc").rglob("*.nbi"))  # the cache was written
