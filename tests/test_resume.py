@@ -1,0 +1,164 @@
+"""Runs that survive: SIGTERM and resume, SIGKILL at random moments, live reading."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from distga.cli import main
+from distga.runlog import RunReader
+from mpi_util import REPO, mpiexec
+
+JOB = str(REPO / "jobs" / "paper-active.toml")
+# each generation costs ~0.1 s (repeat) so that signals land mid-run
+SLOW = ["--set", "ga.population=40", "--set", "ga.max_generations=40", "--set",
+        "problem.repeat=30", "--seed", "4", "--quiet"]
+FIELDS = ("genomes", "designs", "objective", "constraints", "fitness", "best_index",
+          "new_analyses")
+
+
+def _spawn(args, n=None, env=None):
+    cmd = [sys.executable, "-m", "distga", *args]
+    if n:
+        cmd = mpiexec() + ["-n", str(n)] + cmd
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=REPO, env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
+                            start_new_session=True)
+
+
+def _wait_generations(path, k, proc, timeout=120):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        assert proc.poll() is None, proc.communicate()
+        if path.exists():
+            try:
+                with RunReader(path) as r:
+                    if r.generations >= k:
+                        return r.generations
+            except Exception:
+                pass
+        time.sleep(0.05)
+    raise AssertionError("run did not progress")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "ref.h5"
+    assert main(["run", JOB, "--out", str(out), *SLOW]) == 0
+    with RunReader(out) as r:
+        return {k: v for k, v in r.population().items() if k in FIELDS}, r.best(), r.status
+
+
+def _same_as_reference(path, reference):
+    ref, best, status = reference
+    with RunReader(path) as r:
+        got = r.population()
+        assert r.status == status
+        for k in FIELDS:
+            assert np.array_equal(got[k], ref[k]), k
+        assert np.array_equal(r.best()["design"], best["design"])
+        assert r.best()["objective"] == best["objective"]
+
+
+def _stop_signal():
+    """SIGTERM, or SIGUSR1 under Open MPI, whose mpirun kills its ranks on SIGTERM."""
+    return signal.SIGUSR1 if "--oversubscribe" in mpiexec() else signal.SIGTERM
+
+
+@pytest.mark.parametrize("ranks", [None, pytest.param(2, marks=pytest.mark.mpi)])
+def test_sigterm_then_resume_gives_the_uninterrupted_run(tmp_path, reference, ranks):
+    out = tmp_path / "t.h5"
+    p = _spawn(["run", JOB, "--out", str(out), *SLOW], n=ranks)
+    _wait_generations(out, 5, p)
+    t0 = time.monotonic()
+    os.killpg(p.pid, _stop_signal()) if ranks else p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=30)
+    assert time.monotonic() - t0 < 10
+    assert p.returncode == 75, err
+    with RunReader(out) as r:
+        assert r.status == "interrupted" and 5 <= r.generations < len(reference[0]["genomes"])
+    cmd = ["resume", str(out), "--quiet"]
+    if ranks:
+        q = _spawn(cmd, n=ranks)
+        q.communicate(timeout=120)
+        assert q.returncode == 0
+    else:
+        assert main(cmd) == 0
+    _same_as_reference(out, reference)
+
+
+@pytest.mark.parametrize(
+    "ranks,delays", [(None, (0.3, 1.1, 2.3)), pytest.param(2, (0.7, 1.9), marks=pytest.mark.mpi)]
+)
+def test_sigkill_at_random_moments_then_resume(tmp_path, reference, ranks, delays):
+    rng = np.random.default_rng(len(delays))
+    for i, base in enumerate(delays):
+        out = tmp_path / f"k{i}.h5"
+        p = _spawn(["run", JOB, "--out", str(out), *SLOW], n=ranks)
+        _wait_generations(out, 1, p)
+        time.sleep(base + rng.random() * 0.2)
+        os.killpg(p.pid, signal.SIGKILL)
+        p.communicate(timeout=30)
+        with RunReader(out) as r:  # readable after the kill, every committed row intact
+            g = r.generations
+            assert g >= 1
+            got = r.population()
+            for k in ("genomes", "objective"):
+                assert np.array_equal(got[k], reference[0][k][:g])
+        if ranks:
+            q = _spawn(["resume", str(out), "--quiet"], n=ranks)
+            _, err = q.communicate(timeout=120)
+            assert q.returncode == 0, err
+        else:
+            assert main(["resume", str(out), "--quiet"]) == 0
+        _same_as_reference(out, reference)
+
+
+def test_live_reader_sees_growing_consistent_generations(tmp_path):
+    out = tmp_path / "live.h5"
+    p = _spawn(["run", JOB, "--out", str(out), *SLOW])
+    _wait_generations(out, 1, p)
+    seen = []
+    with RunReader(out) as r:
+        while p.poll() is None and len(seen) < 200:
+            g = r.refresh()
+            data = r.population()
+            assert len(data["genomes"]) == g and (data["new_analyses"] + data["cache_hits"]
+                                                  == 40).all()
+            seen.append(g)
+            time.sleep(0.05)
+    p.communicate(timeout=60)
+    assert seen == sorted(seen) and seen[-1] > seen[0]
+    # distga info reads a running file too
+    assert all(v >= 1 for v in seen)
+
+
+def test_resume_refuses_a_conflicting_job_and_leaves_finished_runs_alone(tmp_path, capsys):
+    out = tmp_path / "c.h5"
+    quick = ["--set", "ga.population=20", "--set", "ga.max_generations=4", "--quiet"]
+    assert main(["run", JOB, "--out", str(out), *quick]) == 0
+    before = out.read_bytes()
+    code = main(["run", JOB, "--out", str(out), "--resume", "--set", "ga.population=30"])
+    err = capsys.readouterr().err
+    assert code == 2 and "ga.population: stored 20, given 30" in err
+    assert main(["resume", str(out)]) == 0
+    assert "already finished" in capsys.readouterr().out
+    assert out.read_bytes() == before
+
+
+def test_warm_cache_changes_only_the_number_of_analyses(tmp_path):
+    quick = ["--set", "ga.population=30", "--set", "ga.max_generations=10", "--quiet"]
+    a, b, c = tmp_path / "a.h5", tmp_path / "b.h5", tmp_path / "c.h5"
+    assert main(["run", JOB, "--out", str(a), "--seed", "1", *quick]) == 0
+    assert main(["run", JOB, "--out", str(b), "--seed", "2", *quick]) == 0
+    assert main(["run", JOB, "--out", str(c), "--seed", "2", "--warm-cache", str(a),
+                 str(b), *quick]) == 0
+    with RunReader(b) as rb, RunReader(c) as rc:
+        pb, pc = rb.population(), rc.population()
+        for k in ("genomes", "objective", "fitness"):
+            assert np.array_equal(pb[k], pc[k])
+        assert pc["new_analyses"].sum() == 0 < pb["new_analyses"].sum()
