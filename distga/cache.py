@@ -110,24 +110,37 @@ class CachedEvaluation:
         self.last_hits = 0
         self.total_new = 0
 
-    def __call__(self, genomes: np.ndarray, designs: np.ndarray) -> Evaluation:
-        cache = self.cache
-        n = len(genomes)
-        if cache.scope == "none":
-            result = self.analyse(designs)
-            self.last_new, self.last_hits = n, 0
+    def plan(self, genomes: np.ndarray, designs: np.ndarray) -> tuple:
+        """First half of a call: the designs that need an analysis, and how to assemble."""
+        if self.cache.scope == "none":
+            return (None, None), designs
+        keys = genome_keys(genomes)
+        first: dict[bytes, int] = {}
+        for i, k in enumerate(keys):
+            if k not in self.cache and k not in first:
+                first[k] = i
+        rows = np.fromiter(first.values(), dtype=np.int64, count=len(first))
+        return (keys, list(first)), designs[rows]
+
+    def complete(self, plan: tuple, analysed: Evaluation) -> Evaluation:
+        """Second half: merge the analyses of ``plan``'s designs with the cache hits."""
+        keys, new_keys = plan
+        if keys is None:
+            result = analysed
+            self.last_new, self.last_hits = len(analysed.objective), 0
         else:
-            keys = genome_keys(genomes)
-            first: dict[bytes, int] = {}
-            for i, k in enumerate(keys):
-                if k not in cache and k not in first:
-                    first[k] = i
-            new_keys = list(first)
             if new_keys:
-                rows = np.fromiter(first.values(), dtype=np.int64, count=len(first))
-                cache.add(new_keys, self.analyse(designs[rows]))
-            result = cache.get(keys)
-            cache.end_generation(keys)
-            self.last_new, self.last_hits = len(new_keys), n - len(new_keys)
+                self.cache.add(new_keys, analysed)
+            result = self.cache.get(keys)
+            self.cache.end_generation(keys)
+            self.last_new, self.last_hits = len(new_keys), len(keys) - len(new_keys)
         self.total_new += self.last_new
         return result
+
+    def __call__(self, genomes: np.ndarray, designs: np.ndarray) -> Evaluation:
+        plan, todo = self.plan(genomes, designs)
+        analysed = self.analyse(todo) if len(todo) or plan[0] is None else None
+        if analysed is None:
+            c = self.cache
+            analysed = Evaluation.concatenate([], c.n_constraints, c.n_peaks)
+        return self.complete(plan, analysed)

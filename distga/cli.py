@@ -114,16 +114,25 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
     return job
 
 
+def _no_island_resume(job) -> None:
+    if job.section("islands")["count"] > 1:
+        raise UsageError("--resume: island runs cannot be resumed yet (islands.count > 1)")
+
+
 def prepare_run(args) -> tuple:
     """Validate everything a run needs; returns (job, out, resume). Raises UsageError."""
     if args.command == "resume":
         out = Path(args.run)
         _check_out(out, True, False)
-        return _resume_job(out, None, [], None), out, True
+        job = _resume_job(out, None, [], None)
+        _no_island_resume(job)
+        return job, out, True
     out = Path(args.out)
     _check_out(out, args.resume, args.overwrite)
     if args.resume:
-        return _resume_job(out, args.job, args.overrides, args.seed), out, True
+        job = _resume_job(out, args.job, args.overrides, args.seed)
+        _no_island_resume(job)
+        return job, out, True
     try:
         job = load_job(args.job, args.overrides, args.seed)
     except JobError as e:
@@ -256,9 +265,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"distga: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     from .evaluators import SerialEvaluator
+    from .evaluators.router import LocalRouter
     from .problems import make_problem
 
-    return run_job(job, out, resume, args, SerialEvaluator(make_problem(job.problem_spec())))
+    evaluator = SerialEvaluator(make_problem(job.problem_spec()))
+    count = job.section("islands")["count"]
+    if count > 1:
+        evaluator = LocalRouter(evaluator, count)
+    return run_job(job, out, resume, args, evaluator)
 
 
 def run_job(job, out: Path, resume: bool, args, evaluator) -> int:
@@ -266,18 +280,21 @@ def run_job(job, out: Path, resume: bool, args, evaluator) -> int:
     stop = StopFlag()
     previous = stop.install()
     evaluator.stop_requested = stop
-    runner = Runner(
-        job,
-        evaluator,
-        out,
+    common = dict(
         quiet=args.quiet,
         overwrite=getattr(args, "overwrite", False),
         stop_requested=stop,
         print_fn=lambda s: print(s, flush=True),
-        warm_logs=getattr(args, "warm_cache", []),
     )
+    islands = job.section("islands")["count"] > 1
+    if islands:
+        from .islands import IslandRunner
+
+        runner = IslandRunner(job, evaluator, out, **common)
+    else:
+        runner = Runner(job, evaluator, out, warm_logs=getattr(args, "warm_cache", []), **common)
     try:
-        result = runner.run(resume=resume)
+        result = runner.run() if islands else runner.run(resume=resume)
     except KeyboardInterrupt:
         print("distga: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

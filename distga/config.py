@@ -96,7 +96,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "edges": Key(list, [], "a list of [source, target] island pairs (topology = edges)"),
         "emigrants": Key(str, "best", " or ".join(EMIGRANTS), EMIGRANTS),
         "replacement": Key(str, "worst", " or ".join(REPLACEMENTS), REPLACEMENTS),
-        "cache": Key(str, "shared", " or ".join(ISLAND_CACHES), ISLAND_CACHES),
+        "cache": Key(str, "island", " or ".join(ISLAND_CACHES), ISLAND_CACHES),
         "stop": Key(str, "all", "any (all stop when one converges) or all", ISLAND_STOPS),
     },
 }
@@ -248,6 +248,8 @@ def _cross_checks(v: dict) -> None:
             f"islands.migrants: {isl['migrants']} is out of range; allowed: "
             f"0..{ga['population']} (at most ga.population)"
         )
+    if isl["count"] > 1 and isl["cache"] == "shared" and v["cache"]["scope"] == "generation":
+        raise JobError('islands.cache: "shared" needs cache.scope = "run" or "none"')
     if isl["topology"] == "edges":
         edges = isl["edges"]
         for e in edges:

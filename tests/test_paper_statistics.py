@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from mpi_util import REPO
 
 from distga.config import load_job
 from distga.driver import Runner
 from distga.evaluators import SerialEvaluator
 from distga.problems import make_problem
-from mpi_util import REPO
 
 SEEDS = range(1, 11)
 

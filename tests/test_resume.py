@@ -8,26 +8,40 @@ import time
 
 import numpy as np
 import pytest
+from mpi_util import REPO, mpiexec
 
 from distga.cli import main
 from distga.runlog import RunReader
-from mpi_util import REPO, mpiexec
 
 JOB = str(REPO / "jobs" / "paper-active.toml")
 # each generation costs ~0.1 s (repeat) so that signals land mid-run
-SLOW = ["--set", "ga.population=40", "--set", "ga.max_generations=40", "--set",
-        "problem.repeat=30", "--seed", "4", "--quiet"]
-FIELDS = ("genomes", "designs", "objective", "constraints", "fitness", "best_index",
-          "new_analyses")
+SLOW = [
+    "--set",
+    "ga.population=40",
+    "--set",
+    "ga.max_generations=40",
+    "--set",
+    "problem.repeat=30",
+    "--seed",
+    "4",
+    "--quiet",
+]
+FIELDS = ("genomes", "designs", "objective", "constraints", "fitness", "best_index", "new_analyses")
 
 
 def _spawn(args, n=None, env=None):
     cmd = [sys.executable, "-m", "distga", *args]
     if n:
         cmd = mpiexec() + ["-n", str(n)] + cmd
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=REPO, env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
-                            start_new_session=True)
+    return subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
+        start_new_session=True,
+    )
 
 
 def _wait_generations(path, k, proc, timeout=120):
@@ -127,8 +141,10 @@ def test_live_reader_sees_growing_consistent_generations(tmp_path):
         while p.poll() is None and len(seen) < 200:
             g = r.refresh()
             data = r.population()
-            assert len(data["genomes"]) == g and (data["new_analyses"] + data["cache_hits"]
-                                                  == 40).all()
+            assert (
+                len(data["genomes"]) == g
+                and (data["new_analyses"] + data["cache_hits"] == 40).all()
+            )
             seen.append(g)
             time.sleep(0.05)
     p.communicate(timeout=60)
@@ -155,8 +171,10 @@ def test_warm_cache_changes_only_the_number_of_analyses(tmp_path):
     a, b, c = tmp_path / "a.h5", tmp_path / "b.h5", tmp_path / "c.h5"
     assert main(["run", JOB, "--out", str(a), "--seed", "1", *quick]) == 0
     assert main(["run", JOB, "--out", str(b), "--seed", "2", *quick]) == 0
-    assert main(["run", JOB, "--out", str(c), "--seed", "2", "--warm-cache", str(a),
-                 str(b), *quick]) == 0
+    assert (
+        main(["run", JOB, "--out", str(c), "--seed", "2", "--warm-cache", str(a), str(b), *quick])
+        == 0
+    )
     with RunReader(b) as rb, RunReader(c) as rc:
         pb, pc = rb.population(), rc.population()
         for k in ("genomes", "objective", "fitness"):

@@ -93,10 +93,29 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
         except Exception:
             traceback.print_exc()
             comm.Abort(1)
+        if setup["islands"] > 1:
+            from .islands_mpi import lead_island, split_islands
+
+            _, group, _ = split_islands(comm, setup["islands"])
+            if group.Get_rank() == 0:
+                return lead_island(problem, comm, group, *setup["parallel"])
+            return serve(problem, group, fault=_fault_hook())
         return serve(problem, comm, fault=_fault_hook())
     try:
         job, out, resume = prepare_run(args)
-        setup = {"ok": True, "spec": job.problem_spec()}
+        count = job.section("islands")["count"]
+        if count > comm.Get_size():
+            raise usage_error(
+                f"islands.count = {count} needs at least {count} MPI ranks; "
+                f"this job has {comm.Get_size()}"
+            )
+        par = job.section("parallel")
+        setup = {
+            "ok": True,
+            "spec": job.problem_spec(),
+            "islands": count,
+            "parallel": (par["master_share"], par["chunking"]),
+        }
     except usage_error as e:
         print(f"distga: error: {e}", file=sys.stderr, flush=True)
         comm.bcast({"ok": False, "code": 2}, root=0)
@@ -106,12 +125,17 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
         comm.bcast({"ok": False, "code": 1}, root=0)
         return 1
     comm.bcast(setup, root=0)
-    par = job.section("parallel")
     evaluator = None
     code = 1
     try:
         problem = make_problem(job.problem_spec())
-        evaluator = MasterWorkerEvaluator(problem, comm, par["master_share"], par["chunking"])
+        if count > 1:
+            from .islands_mpi import MPIRouter, split_islands
+
+            _, group, ranks = split_islands(comm, count)
+            evaluator = MPIRouter(problem, comm, group, ranks, par["master_share"], par["chunking"])
+        else:
+            evaluator = MasterWorkerEvaluator(problem, comm, par["master_share"], par["chunking"])
         code = run_job(job, out, resume, args, evaluator)
     except BaseException:
         traceback.print_exc()

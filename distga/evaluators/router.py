@@ -1,0 +1,36 @@
+"""Island routers in one process: every island analysed by one local evaluator."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..problems.base import Evaluation
+
+
+class LocalRouter:
+    """``submit(island, designs)`` / ``collect()`` over one evaluator (serial runs)."""
+
+    def __init__(self, evaluator, n_islands: int) -> None:
+        self.evaluator = evaluator
+        self.n_ranks = evaluator.n_ranks
+        self.library = evaluator.library
+        self.island_ranks = [[0]] * n_islands
+        self._pending: dict[int, np.ndarray] = {}
+        self.stop_requested = None
+
+    def warm_up(self) -> float:
+        return self.evaluator.warm_up()
+
+    def submit(self, island: int, designs: np.ndarray) -> None:
+        self._pending[island] = designs
+
+    def collect(self) -> dict[int, Evaluation]:
+        out = {i: self.evaluator.analyse(d) for i, d in self._pending.items()}
+        self._pending = {}
+        return out
+
+    def take_timing(self):
+        return self.evaluator.take_timing()
+
+    def close(self, exit_code: int = 0) -> None:
+        self.evaluator.close()

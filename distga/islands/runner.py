@@ -1,0 +1,275 @@
+"""The island model: several populations evolving in lockstep, with migration.
+
+Every island's GA, its cache, the migrations and the run log live in one
+process (rank 0), which keeps one writer and makes the run depend only on the
+seed and the island count. The analyses of island ``i`` go through a *router*
+(``submit(i, designs)`` for every island, then ``collect()``), which runs them
+on island ``i``'s own group of ranks under MPI, or in this process serially.
+
+Per generation::
+
+    for every island: genomes_i <- breed(island_i) (or random, generation 1)
+    for every island: submit its designs that the cache has not seen
+    collect every island's analyses; assess each island
+    if generation % migration_interval == 0: migrate (emigrants chosen after
+        evolving, merged before the next breeding)
+    record every island, commit; stop when one island (stop = "any") or every
+        island (stop = "all") has met its stop rule, or at max_generations
+
+Seeds: island i draws from ``SeedSequence(seed).spawn(count)[i]``; migrations
+from a further stream of the same seed.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from ..cache import CachedEvaluation, FitnessCache
+from ..config import Job
+from ..driver import (
+    RunResult,
+    _better,
+    _progress_line,
+    _rng_json,
+    _status_of,
+    best_candidate,
+    summary_lines,
+    versions,
+)
+from ..ga import Encoding, Generation, assess, breed
+from ..problems import make_problem
+from ..runlog import RunWriter
+from .migration import migrate, topology_edges
+
+
+def island_streams(seed: int, count: int) -> tuple[list[np.random.Generator], np.random.Generator]:
+    """The islands' generators and the migrations' generator, all from ``seed``."""
+    children = np.random.SeedSequence(seed).spawn(count + 1)
+    return [np.random.default_rng(c) for c in children[:count]], np.random.default_rng(children[-1])
+
+
+class IslandRunner:
+    """Run a job with ``[islands] count >= 2`` through ``router``, writing ``out``."""
+
+    def __init__(
+        self,
+        job: Job,
+        router,
+        out: str | Path,
+        *,
+        quiet: bool = False,
+        overwrite: bool = False,
+        stop_requested: Callable[[], bool] = lambda: False,
+        print_fn: Callable[[str], None] = print,
+    ) -> None:
+        self.job = job
+        self.isl = job.section("islands")
+        self.k = self.isl["count"]
+        self.problem = make_problem(job.problem_spec())
+        self.config = job.ga_config()
+        self.fitness_config = job.fitness_config()
+        self.encoding = Encoding(
+            self.problem.lower, self.problem.upper, self.config.bits_per_variable, self.config.gray
+        )
+        self.router = router
+        self.out = Path(out)
+        self.quiet, self.overwrite = quiet, overwrite
+        self.stop_requested = stop_requested
+        self.print = print_fn
+        scope = job.section("cache")["scope"]
+        p = self.problem
+        if self.isl["cache"] == "shared":
+            shared = FitnessCache(scope, p.n_constraints, p.n_peaks)
+            self.caches = [shared] * self.k
+        else:
+            self.caches = [FitnessCache(scope, p.n_constraints, p.n_peaks) for _ in range(self.k)]
+        self.cached = [CachedEvaluation(c, None) for c in self.caches]
+        self.best = None
+
+    def _evaluate_all(self, genomes: list[np.ndarray]) -> list:
+        """Every island's evaluation of this generation.
+
+        With per-island caches all islands are planned and submitted before any
+        result is collected, so their analyses run at the same time on their
+        groups. With the shared cache the islands go one after another, so a
+        design that island i analysed is a hit for island i+1.
+        """
+        shared = self.isl["cache"] == "shared"
+        plans, out = [], [None] * self.k
+        for i, g in enumerate(genomes):
+            plan, todo = self.cached[i].plan(g, self.encoding.decode(g))
+            self.router.submit(i, todo)
+            if shared:
+                out[i] = self.cached[i].complete(plan, self.router.collect()[i])
+            plans.append(plan)
+        if not shared:
+            results = self.router.collect()
+            out = [c.complete(p, results[i]) for i, (c, p) in enumerate(zip(self.cached, plans))]
+        return out
+
+    def _writer(self, compile_seconds: float) -> RunWriter:
+        p = self.problem
+        attrs = {
+            "job": self.job.text(),
+            "seed": self.job.seed,
+            "n_ranks": self.router.n_ranks,
+            "versions": json.dumps(versions()),
+            "mpi_library": self.router.library,
+            "problem": json.dumps(p.describe()),
+            "names": json.dumps(list(p.names)),
+            "compile_seconds": compile_seconds,
+            "island_ranks": json.dumps(self.router.island_ranks),
+        }
+        return RunWriter(
+            self.out,
+            attrs,
+            n_islands=self.k,
+            population=self.config.population,
+            genome_length=self.encoding.length,
+            n_var=p.n_var,
+            n_constraints=p.n_constraints,
+            n_peaks=p.n_peaks,
+            n_ranks=self.router.n_ranks,
+            overwrite=self.overwrite,
+        )
+
+    def _record(self, writer, i, gen: Generation, rng, seconds):
+        e = gen.evaluation
+        writer.append_population(
+            i,
+            gen.generation - 1,
+            {
+                "genomes": gen.genomes,
+                "designs": gen.designs,
+                "fitness": gen.fitness,
+                "objective": e.objective,
+                "diverged": e.diverged,
+                "constraints": e.constraints,
+                "peaks": e.peaks,
+                "new_analyses": self.cached[i].last_new,
+                "cache_hits": self.cached[i].last_hits,
+                "best_index": gen.best_index,
+                "best_share": gen.best_share,
+                "wall_time": seconds,
+                "rng_state": _rng_json(rng),
+            },
+        )
+        b = best_candidate(gen)
+        if self.best is None or _better(gen, b, self.best):
+            self.best = {
+                "design": gen.designs[b].copy(),
+                "genome": gen.genomes[b].copy(),
+                "objective": float(e.objective[b]),
+                "fitness": float(gen.fitness[b]),
+                "constraints": e.constraints[b].copy(),
+                "peaks": e.peaks[b].copy(),
+                "generation": gen.generation,
+                "population": i,
+                "feasible": bool(e.feasible[b]),
+            }
+            writer.set_best(**self.best)
+
+    def run(self) -> RunResult:
+        rngs, mig_rng = island_streams(self.job.seed, self.k)
+        compile_seconds = self.router.warm_up()
+        writer = self._writer(compile_seconds)
+        if not self.quiet:
+            self.print(
+                f"compile/load {compile_seconds:.2f} s; {self.k} islands on "
+                f"{self.router.n_ranks} rank(s) {self.router.island_ranks}; "
+                f"writing {self.out}"
+            )
+        status, reason = "failed", ""
+        t_run = time.perf_counter()
+        done = [None] * self.k  # generation at which each island met its stop rule
+        gens: list[Generation] | None = None
+        g = 0
+        try:
+            while True:
+                t0 = time.perf_counter()
+                g += 1
+                if gens is None:
+                    genomes = [self.encoding.random(r, self.config.population) for r in rngs]
+                else:
+                    genomes = [
+                        breed(x.genomes, x.fitness, r, self.config) for x, r in zip(gens, rngs)
+                    ]
+                evs = self._evaluate_all(genomes)
+                gens = [
+                    assess(g, gm, self.encoding, ev, self.config, self.fitness_config)
+                    for gm, ev in zip(genomes, evs)
+                ]
+                for i, x in enumerate(gens):
+                    if done[i] is None and x.stop_reason is not None:
+                        done[i] = (g, x.stop_reason)
+                stopping = (
+                    any(done) if self.isl["stop"] == "any" else all(done)
+                ) or g >= self.config.max_generations
+                records = []
+                if not stopping and g % self.isl["migration_interval"] == 0:
+                    edges = topology_edges(
+                        self.isl["topology"], self.k, self.job.seed, g, self.isl["edges"]
+                    )
+                    gens, records = migrate(
+                        gens,
+                        edges,
+                        self.isl["migrants"],
+                        self.isl["emigrants"],
+                        self.isl["replacement"],
+                        mig_rng,
+                        self.encoding,
+                        self.config,
+                        self.fitness_config,
+                    )
+                seconds = time.perf_counter() - t0
+                for i, x in enumerate(gens):
+                    self._record(writer, i, x, rngs[i], seconds)
+                writer.append_migrations([(g, s, t, obj, gm) for s, t, gm, obj in records])
+                writer.append_timing(g - 1, self.router.take_timing(), 0.0)
+                writer.set_attr("island_stops", json.dumps(done))
+                writer.commit(g)
+                if not self.quiet:
+                    b = max(range(self.k), key=lambda i: gens[i].fitness[gens[i].best_index])
+                    self.print(
+                        _progress_line(
+                            gens[b],
+                            sum(c.last_new for c in self.cached),
+                            sum(c.last_hits for c in self.cached),
+                            seconds,
+                        )
+                        + f"  island {b}"
+                        + (f"  migrants {len(records)}" if records else "")
+                    )
+                if stopping:
+                    if g >= self.config.max_generations and not any(done):
+                        reason = "max_generations"
+                    else:
+                        reason = next(d[1] for d in done if d)
+                    status = _status_of(reason)
+                    break
+                if self.stop_requested():
+                    status, reason = "interrupted", "signal"
+                    break
+        except BaseException as exc:
+            status, reason = "failed", f"{type(exc).__name__}: {exc}"[:500]
+            raise
+        finally:
+            try:
+                writer.set_status(status, reason)
+            finally:
+                writer.close()
+        seconds = time.perf_counter() - t_run
+        analyses = sum(c.total_new for c in self.cached)
+        if not self.quiet:
+            for line in summary_lines(
+                self.problem.names, self.best or {}, status, reason, g, analyses, seconds
+            ):
+                self.print(line)
+        return RunResult(
+            status, reason, g, self.best or {}, analyses, seconds, self.out, self.problem.names
+        )

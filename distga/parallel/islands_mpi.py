@@ -1,0 +1,149 @@
+"""Island groups over MPI: the world splits into one group of ranks per island.
+
+World rank 0 runs every island's GA (``IslandRunner``) and leads island 0's
+group; the first rank of every other group leads it. Island ``i``'s designs
+go from rank 0 to its leader, which spreads them over its group with the same
+``MasterWorkerEvaluator`` as a single-population run, and sends the results
+and its group's timings back. Ranks go to islands in contiguous blocks of
+near-equal size, so the result depends on the seed and the island count only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+
+from ..evaluators.serial import RankTiming
+from ..problems.base import Evaluation, Problem
+from .master_worker import MasterWorkerEvaluator, RemoteError, _poll, _unpack
+
+TAG_ITASK, TAG_ISTOP, TAG_IRESULT, TAG_IERROR = 21, 22, 23, 24
+
+
+def island_of(rank: int, size: int, count: int) -> int:
+    return rank * count // size
+
+
+def split_islands(world, count: int):
+    """(this rank's island, its group communicator, world ranks of every island)."""
+    size = world.Get_size()
+    if count > size:
+        raise ValueError(f"islands.count = {count} needs at least {count} MPI ranks; got {size}")
+    mine = island_of(world.Get_rank(), size, count)
+    group = world.Split(color=mine, key=world.Get_rank())
+    ranks = [[r for r in range(size) if island_of(r, size, count) == i] for i in range(count)]
+    return mine, group, ranks
+
+
+class MPIRouter:
+    """Rank 0's router: island 0 on its own group, the others through their leaders."""
+
+    def __init__(
+        self, problem: Problem, world, group, island_ranks, master_share=1.0, chunking="dynamic"
+    ) -> None:
+        self.world = world
+        self.problem = problem
+        self.island_ranks = island_ranks
+        self.n_ranks = world.Get_size()
+        self.local = MasterWorkerEvaluator(problem, group, master_share, chunking)
+        self.library = self.local.library
+        self._width = 1 + problem.n_constraints + problem.n_peaks + 1
+        self._pending: dict[int, int] = {}
+        self._local_designs = None
+        self._timing = RankTiming.zeros(self.n_ranks)
+        self.stop_requested = None
+
+    def warm_up(self) -> float:
+        return self.local.warm_up()
+
+    def submit(self, island: int, designs: np.ndarray) -> None:
+        if island == 0:
+            self._local_designs = designs
+            return
+        leader = self.island_ranks[island][0]
+        msg = np.empty(1 + designs.size)
+        msg[0] = len(designs)
+        msg[1:] = designs.ravel()
+        self.world.Send(msg, dest=leader, tag=TAG_ITASK)
+        self._pending[island] = leader
+
+    def collect(self) -> dict[int, Evaluation]:
+        out = {}
+        if self._local_designs is not None:
+            out[0] = self.local.analyse(self._local_designs)
+            self._local_designs = None
+            t = self.local.take_timing()
+            for j, r in enumerate(self.island_ranks[0]):
+                self._add(r, t, j)
+        status = MPI.Status()
+        for island, leader in self._pending.items():
+            _poll(self.world, leader, MPI.ANY_TAG, status)
+            if status.Get_tag() == TAG_IERROR:
+                buf = np.empty(status.Get_count(MPI.BYTE), dtype=np.uint8)
+                self.world.Recv(buf, source=leader, tag=TAG_IERROR)
+                raise RemoteError(leader, buf.tobytes().decode(errors="replace"))
+            buf = np.empty(status.Get_count(MPI.DOUBLE))
+            self.world.Recv(buf, source=leader, tag=TAG_IRESULT)
+            n, gs = int(buf[0]), int(buf[1])
+            t = RankTiming(
+                buf[2 : 2 + gs],
+                buf[2 + gs : 2 + 2 * gs],
+                buf[2 + 2 * gs : 2 + 3 * gs],
+                buf[2 + 3 * gs : 2 + 4 * gs].astype(np.int64),
+            )
+            for j, r in enumerate(self.island_ranks[island]):
+                self._add(r, t, j)
+            rows = buf[2 + 4 * gs :].reshape(n, self._width)
+            out[island] = _unpack(rows, self.problem.n_constraints, self.problem.n_peaks)
+        self._pending = {}
+        return out
+
+    def _add(self, world_rank: int, t: RankTiming, j: int) -> None:
+        self._timing.busy[world_rank] += t.busy[j]
+        self._timing.comm[world_rank] += t.comm[j]
+        self._timing.idle[world_rank] += t.idle[j]
+        self._timing.designs[world_rank] += t.designs[j]
+
+    def take_timing(self) -> RankTiming:
+        t, self._timing = self._timing, RankTiming.zeros(self.n_ranks)
+        return t
+
+    def close(self, exit_code: int = 0) -> None:
+        self.local.close(exit_code)
+        for ranks in self.island_ranks[1:]:
+            self.world.Send(np.array([float(exit_code)]), dest=ranks[0], tag=TAG_ISTOP)
+
+
+def lead_island(problem: Problem, world, group, master_share=1.0, chunking="dynamic") -> int:
+    """A non-zero island leader's loop: analyse rank 0's batches on this group."""
+    import traceback
+
+    ev = MasterWorkerEvaluator(problem, group, master_share, chunking)
+    ev.warm_up()
+    status = MPI.Status()
+    width = 1 + problem.n_constraints + problem.n_peaks + 1
+    gs = group.Get_size()
+    while True:
+        _poll(world, 0, MPI.ANY_TAG, status)
+        tag = status.Get_tag()
+        buf = np.empty(status.Get_count(MPI.DOUBLE))
+        world.Recv(buf, source=0, tag=tag)
+        if tag == TAG_ISTOP:
+            ev.close(int(buf[0]))
+            return int(buf[0])
+        n = int(buf[0])
+        try:
+            e = ev.analyse(buf[1:].reshape(n, problem.n_var))
+        except Exception:
+            text = traceback.format_exc()
+            world.Send(np.frombuffer(text.encode(), dtype=np.uint8), dest=0, tag=TAG_IERROR)
+            continue
+        t = ev.take_timing()
+        out = np.empty(2 + 4 * gs + n * width)
+        out[0], out[1] = n, gs
+        out[2 : 2 + gs], out[2 + gs : 2 + 2 * gs] = t.busy, t.comm
+        out[2 + 2 * gs : 2 + 3 * gs], out[2 + 3 * gs : 2 + 4 * gs] = t.idle, t.designs
+        out[2 + 4 * gs :] = np.column_stack(
+            [e.objective, e.constraints, e.peaks, e.diverged.astype(float)]
+        ).ravel()
+        world.Send(out, dest=0, tag=TAG_IRESULT)
