@@ -47,7 +47,7 @@ def world():
 def library_version() -> str:
     from mpi4py import MPI
 
-    return MPI.Get_library_version().strip().splitlines()[0]
+    return MPI.Get_library_version().replace("\x00", "").strip().splitlines()[0]
 
 
 def _fault_hook():

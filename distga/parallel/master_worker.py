@@ -101,7 +101,7 @@ class MasterWorkerEvaluator:
         self.master_share = master_share
         self.chunking = chunking
         self.stop_requested = stop_requested or (lambda: False)
-        self.library = MPI.Get_library_version().strip().splitlines()[0]
+        self.library = MPI.Get_library_version().replace("\x00", "").strip().splitlines()[0]
         self.timing = RankTiming.zeros(self.n_ranks)
         self._m, self._p = problem.n_constraints, problem.n_peaks
         self._width = 1 + self._m + self._p + 1

@@ -127,6 +127,7 @@ class RunWriter:
             )
         except BaseException:
             self.f.close()
+            self.path.unlink(missing_ok=True)  # no partial file left behind
             raise
         self.generations = 0
 

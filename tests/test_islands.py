@@ -1,0 +1,166 @@
+"""Island model: pure migration logic, and the same run on 1, 2 and 4 ranks."""
+
+import h5py
+import numpy as np
+import pytest
+from mpi_util import REPO, run
+
+from distga.cli import main
+from distga.ga import Encoding, FitnessConfig, GAConfig, assess
+from distga.islands import merge, migrate, replacement_slots, topology_edges
+from distga.islands.migration import choose_emigrants
+from distga.problems import AnalyticProblem
+
+JOB = str(REPO / "jobs" / "islands-ring.toml")
+QUICK = [
+    "--set",
+    "ga.population=24",
+    "--set",
+    "ga.max_generations=12",
+    "--set",
+    "islands.migration_interval=3",
+    "--quiet",
+]
+
+
+def _islands(k=3, n=10, seed=0):
+    prob = AnalyticProblem(4)
+    enc = Encoding(prob.lower, prob.upper, 6)
+    cfg = GAConfig(population=n)
+    rng = np.random.default_rng(seed)
+    gens = []
+    for _ in range(k):
+        g = enc.random(rng, n)
+        gens.append(assess(1, g, enc, prob.evaluate(enc.decode(g)), cfg, FitnessConfig()))
+    return gens, enc, cfg
+
+
+def test_topologies():
+    assert topology_edges("ring", 3) == [(0, 1), (1, 2), (2, 0)]
+    assert len(topology_edges("fully_connected", 4)) == 12
+    r1 = topology_edges("random", 5, seed=7, generation=10)
+    assert r1 == topology_edges("random", 5, seed=7, generation=10)  # seed-derived
+    assert all(a != b for a, b in r1) and sorted(a for a, _ in r1) == list(range(5))
+    assert topology_edges("edges", 3, edges=[[0, 2]]) == [(0, 2)]
+    assert topology_edges("ring", 1) == []
+
+
+def test_ring_sends_each_islands_best_to_the_next():
+    gens, enc, cfg = _islands()
+    rng = np.random.default_rng(1)
+    new, records = migrate(
+        gens, topology_edges("ring", 3), 1, "best", "worst", rng, enc, cfg, FitnessConfig()
+    )
+    for i in range(3):
+        src, dst = i, (i + 1) % 3
+        best = gens[src].genomes[np.argmax(gens[src].fitness)]
+        worst = int(np.argmin(gens[dst].fitness))
+        assert np.array_equal(new[dst].genomes[worst], best)  # arrived intact, in the worst slot
+        others = np.arange(10) != worst
+        assert np.array_equal(new[dst].genomes[others], gens[dst].genomes[others])
+    assert sorted((s, t) for s, t, _, _ in records) == [(0, 1), (1, 2), (2, 0)]
+
+
+def test_migrants_carry_their_evaluation():
+    gens, enc, cfg = _islands()
+    m = choose_emigrants(0, gens[0], 3, "best", np.random.default_rng(0))
+    merged, _ = merge(gens[1], [m], "worst", np.random.default_rng(0), enc, cfg, FitnessConfig())
+    for j, g in enumerate(m.genomes):
+        row = np.flatnonzero((merged.genomes == g).all(axis=1))[0]
+        assert merged.evaluation.objective[row] == m.evaluation.objective[j]
+        assert np.array_equal(merged.evaluation.constraints[row], m.evaluation.constraints[j])
+        assert merged.fitness[row] == m.fitness[j]
+
+
+def test_replacement_policies():
+    rng = np.random.default_rng(0)
+    fit = np.array([5.0, 1.0, 3.0, 0.0, 4.0])
+    inc = np.array([2.0, 10.0])
+    slots, chosen = replacement_slots(fit, inc, "worst", rng)
+    assert list(slots) == [3, 1] and list(chosen) == [1, 0]  # best migrant -> worst resident
+    slots, chosen = replacement_slots(fit, np.array([0.5, -1.0]), "if_better", rng)
+    assert list(slots) == [3] and list(chosen) == [0]  # only 0.5 beats the worst (0.0)
+    slots, _ = replacement_slots(fit, inc, "random", rng)
+    assert len(set(slots.tolist())) == 2
+
+
+def _hist(path):
+    with h5py.File(path, "r") as f:
+        return {
+            f"{i}/{k}": f[f"populations/{i}/{k}"][()]
+            for i in range(2)
+            for k in ("genomes", "objective", "fitness", "best_index")
+        } | {
+            "mig": f["migrations"][()],
+            "best": f["best/design"][()],
+            "n_islands": f.attrs["n_islands"],
+        }
+
+
+@pytest.mark.mpi
+def test_two_islands_same_history_on_1_2_and_4_ranks(tmp_path):
+    hists = {}
+    for n in (None, 2, 4):
+        out = tmp_path / f"i{n}.h5"
+        r = run(["run", JOB, "--out", str(out), "--seed", "3", *QUICK], n=n)
+        assert r.returncode == 0, r.stderr
+        hists[n] = _hist(out)
+    ref = hists[None]
+    assert ref["n_islands"] == 2 and len(ref["mig"]) > 0
+    for n in (2, 4):
+        for k, v in ref.items():
+            if k == "mig":
+                assert np.array_equal(hists[n][k], v)
+            else:
+                assert np.array_equal(hists[n][k], v), (n, k)
+
+
+def test_one_island_is_the_single_population_run(tmp_path):
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    assert main(["run", JOB, "--out", str(a), "--set", "islands.count=1", *QUICK]) == 0
+    assert (
+        main(
+            [
+                "run",
+                str(REPO / "jobs" / "paper-active.toml"),
+                "--out",
+                str(b),
+                "--set",
+                "ga.population=24",
+                "--set",
+                "ga.max_generations=12",
+                "--quiet",
+                "--seed",
+                "1",
+            ]
+        )
+        == 0
+    )
+    with h5py.File(a, "r") as fa, h5py.File(b, "r") as fb:
+        assert np.array_equal(fa["populations/0/genomes"][()], fb["populations/0/genomes"][()])
+
+
+def test_island_stop_rules_are_recorded(tmp_path):
+    out = tmp_path / "s.h5"
+    assert (
+        main(
+            [
+                "run",
+                JOB,
+                "--out",
+                str(out),
+                "--set",
+                "islands.stop=any",
+                "--quiet",
+                "--set",
+                "ga.population=20",
+            ]
+        )
+        == 0
+    )
+    with h5py.File(out, "r") as f:
+        assert f.attrs["status"] == "converged"
+        import json
+
+        stops = json.loads(f.attrs["island_stops"])
+        assert any(s is not None for s in stops)
