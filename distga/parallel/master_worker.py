@@ -8,11 +8,14 @@ Protocol (all messages float64 arrays except errors):
 * stop, master -> worker, tag STOP: ``[exit_code]``
 * error, worker -> master, tag ERROR: the traceback as UTF-8 bytes (uint8)
 
-Load balance: *dynamic hand-out* by default. The designs are cut into chunks of
-a multiple of the kernel's lane count; each worker gets one, and gets the next
-when its result comes back; the master analyses a chunk itself whenever no
-result is waiting (``master_share > 0``). Chunks go to whoever is free, so a
-slow or oversubscribed rank simply takes fewer. ``chunking = "static"`` gives
+Load balance: *dynamic hand-out* by default, with guided chunk sizes (about
+the remaining designs over twice the ranks, in whole multiples of the
+kernel's lane count: large chunks first for few messages, small ones last for
+an even finish). Each worker holds ``PREFETCH`` chunks, so it never waits for
+the master while the master analyses; it gets a new one whenever a result
+comes back, and the master analyses small chunks itself whenever no result is
+waiting (``master_share > 0``). Chunks go to whoever is free, so a slow or
+oversubscribed rank simply takes fewer. ``chunking = "static"`` gives
 each rank one balanced slice instead (the master ``master_share`` of a
 worker's), the cheapest in messages when ranks are equal. Results are placed by
 index and the kernel's result does not depend on its batch, so any split gives
@@ -39,7 +42,8 @@ from ..problems.base import Evaluation, Problem
 
 TAG_TASK, TAG_STOP, TAG_RESULT, TAG_ERROR = 11, 12, 13, 14
 LANES = 8
-SPIN_SECONDS = 0.05
+SPIN_SECONDS = 0.002
+PREFETCH = 2
 
 
 class RemoteError(RuntimeError):
@@ -122,16 +126,19 @@ class MasterWorkerEvaluator:
         return t
 
     # -- splitting ---------------------------------------------------------
-    def _chunks(self, n: int) -> list[tuple[int, int]]:
-        workers = self.n_ranks - 1
-        if self.chunking == "static":
-            w = np.array([self.master_share] + [1.0] * workers)
-            ends = np.rint(np.cumsum(w) / w.sum() * n).astype(int)
-            starts = np.concatenate([[0], ends[:-1]])
-            return [(int(s), int(e - s)) for s, e in zip(starts, ends)]
-        # dynamic: about four chunks per rank, a multiple of the lane count
-        size = max(LANES, -(-n // (4 * self.n_ranks) // LANES) * LANES)
-        return [(s, min(size, n - s)) for s in range(0, n, size)]
+    def _static_chunks(self, n: int) -> list[tuple[int, int]]:
+        w = np.array([self.master_share] + [1.0] * (self.n_ranks - 1))
+        ends = np.rint(np.cumsum(w) / w.sum() * n).astype(int)
+        starts = np.concatenate([[0], ends[:-1]])
+        return [(int(s), int(e - s)) for s, e in zip(starts, ends)]
+
+    def _guided(self, remaining: int, cap: int | None = None) -> int:
+        """Guided self-scheduling: a chunk of about remaining / (2 ranks), in whole lanes."""
+        size = -(-remaining // (2 * self.n_ranks))
+        size = max(LANES, -(-size // LANES) * LANES)
+        if cap is not None:
+            size = min(size, cap)
+        return min(size, remaining)
 
     # -- the evaluation ----------------------------------------------------
     def analyse(self, designs: np.ndarray) -> Evaluation:
@@ -142,16 +149,17 @@ class MasterWorkerEvaluator:
         busy = np.zeros(self.n_ranks)
         comm_s = np.zeros(self.n_ranks)
         counts = np.zeros(self.n_ranks, dtype=np.int64)
-        chunks = self._chunks(n)
-        if self.chunking == "static":
-            mine = deque([chunks[0]] if chunks[0][1] else [])
-            queue = deque()
-            todo = {w: [chunks[w]] for w in range(1, self.n_ranks) if chunks[w][1]}
-        else:
-            mine = None
-            queue = deque(chunks)
-            todo = None
-        outstanding: dict[int, tuple[int, int]] = {}
+        outstanding: dict[int, deque] = {w: deque() for w in range(1, self.n_ranks)}
+        next_row = 0  # dynamic hand-out: designs [next_row, n) are not yet assigned
+        static = self.chunking == "static" or self.n_ranks == 1
+        mine: deque = deque()
+
+        def take(cap: int | None = None) -> tuple[int, int]:
+            nonlocal next_row
+            c = self._guided(n - next_row, cap)
+            chunk = (next_row, c)
+            next_row += c
+            return chunk
 
         def send(worker: int, chunk: tuple[int, int]) -> None:
             s, c = chunk
@@ -161,7 +169,7 @@ class MasterWorkerEvaluator:
             t0 = time.perf_counter()
             self.comm.Send(msg, dest=worker, tag=TAG_TASK)
             comm_s[0] += time.perf_counter() - t0
-            outstanding[worker] = chunk
+            outstanding[worker].append(chunk)
             self.sent += c
 
         def local(chunk: tuple[int, int]) -> None:
@@ -187,37 +195,40 @@ class MasterWorkerEvaluator:
             comm_s[src] += buf[3]
             counts[src] += c
             rows[s : s + c] = buf[4:].reshape(c, self._width)
-            del outstanding[src]
+            outstanding[src].popleft()
             comm_s[0] += time.perf_counter() - t0
             return src
 
-        if todo is not None:
-            for w, ch in todo.items():
-                send(w, ch[0])
-        else:
+        if static:
+            parts = self._static_chunks(n) if self.n_ranks > 1 else [(0, n)]
+            if parts[0][1]:
+                mine.append(parts[0])
             for w in range(1, self.n_ranks):
-                if queue:
-                    send(w, queue.popleft())
+                if parts[w][1]:
+                    send(w, parts[w])
+            next_row = n
+        else:
+            for _ in range(PREFETCH):  # each worker holds a spare chunk while it works
+                for w in range(1, self.n_ranks):
+                    if next_row < n:
+                        send(w, take())
         dropping = False
-        while outstanding or queue or mine:
+        while next_row < n or mine or any(outstanding.values()):
             if self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status):
                 src = receive()
-                if queue and not dropping:
-                    send(src, queue.popleft())
+                if next_row < n and not dropping:
+                    send(src, take())
                 continue
             if not dropping and self.stop_requested():
                 dropping = True
-                queue.clear()
-                if mine:
-                    mine.clear()
+                next_row = n
+                mine.clear()
             if mine:
                 local(mine.popleft())
-            elif queue and not dropping and (self.master_share > 0 or self.n_ranks == 1):
-                local(queue.popleft())
-            elif outstanding:
+            elif next_row < n and (self.master_share > 0 or self.n_ranks == 1):
+                local(take(cap=2 * LANES))
+            elif any(outstanding.values()):
                 _poll(self.comm, MPI.ANY_SOURCE, MPI.ANY_TAG, status)
-            elif queue and dropping:
-                queue.clear()
         if dropping:
             raise Interrupted("stop requested during a generation")
         wall = time.perf_counter() - t_start

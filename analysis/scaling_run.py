@@ -1,0 +1,117 @@
+"""Sweep MPI rank counts for one job and write one run log each.
+
+Strong scaling keeps the job fixed; ``--weak`` multiplies the population by the
+number of ranks. Prints, per rank count, the run's wall time (generations only,
+without start-up and compilation), the speedup and efficiency against the
+smallest rank count, and the master's time outside analysis per generation.
+
+    python analysis/scaling_run.py --job jobs/scaling-cost.toml --ranks 1 2 --out-dir runs/scaling
+    python analysis/scaling_run.py ... --launcher "srun -n {n}"          # on a cluster
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+from distga.runlog import RunReader
+
+BIN = Path(sys.executable).parent
+
+
+def default_launcher() -> str:
+    exe = BIN / "mpiexec"
+    exe = str(exe) if exe.exists() else "mpiexec"
+    out = subprocess.run([exe, "--version"], capture_output=True, text=True)
+    extra = " --allow-run-as-root --oversubscribe" if "Open MPI" in out.stdout else ""
+    return exe + extra + " -n {n}"
+
+
+def summarise(path: Path) -> dict:
+    with RunReader(path) as r:
+        p = r.population(0)
+        t = r.timing()
+        return {
+            "file": str(path),
+            "ranks": int(r.attrs["n_ranks"]),
+            "population": int(p["genomes"].shape[1]),
+            "generations": r.generations,
+            "analyses": int(p["new_analyses"].sum()),
+            "seconds": float(p["wall_time"].sum()),
+            "master_overhead_us": 1e6 * float(t["master_overhead"].mean()),
+            "busy": t["rank_busy"].sum(axis=0).tolist(),
+            "comm": t["rank_comm"].sum(axis=0).tolist(),
+            "idle": t["rank_idle"].sum(axis=0).tolist(),
+        }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--job", required=True)
+    ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--out-dir", required=True, type=Path)
+    ap.add_argument("--launcher", default=None, help='e.g. "srun -n {n}" (default: mpiexec)')
+    ap.add_argument("--weak", action="store_true", help="population = base x ranks")
+    ap.add_argument("--label", default=None, help="file prefix (default strong/weak)")
+    ap.add_argument("--set", action="append", default=[], dest="overrides")
+    ap.add_argument("--seed", type=int, default=None)
+    args = ap.parse_args(argv)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    launcher = args.launcher or default_launcher()
+    label = args.label or ("weak" if args.weak else "strong")
+    base_pop = None
+    if args.weak:
+        from distga.config import load_job
+
+        base_pop = load_job(args.job, args.overrides).values["ga"]["population"]
+    rows = []
+    for n in args.ranks:
+        out = args.out_dir / f"{label}-n{n}.h5"
+        cmd = shlex.split(launcher.format(n=n)) + [
+            str(BIN / "distga"),
+            "run",
+            args.job,
+            "--out",
+            str(out),
+            "--overwrite",
+            "--quiet",
+        ]
+        for o in args.overrides:
+            cmd += ["--set", o]
+        if args.weak:
+            cmd += ["--set", f"ga.population={base_pop * n}"]
+        if args.seed is not None:
+            cmd += ["--seed", str(args.seed)]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            sys.stderr.write(r.stdout + r.stderr)
+            return r.returncode
+        rows.append(summarise(out))
+    t0 = rows[0]["seconds"] * (rows[0]["ranks"] if not args.weak else 1)
+    print(
+        f"{'ranks':>5} {'pop':>6} {'analyses':>9} {'seconds':>9} {'speedup':>8} "
+        f"{'eff.':>6} {'master us/gen':>14}"
+    )
+    for row in rows:
+        if args.weak:
+            eff = rows[0]["seconds"] / row["seconds"]
+            sp = eff * row["ranks"] / rows[0]["ranks"]
+        else:
+            sp = rows[0]["seconds"] / row["seconds"] * rows[0]["ranks"]
+            eff = sp / row["ranks"]
+        row.update(speedup=sp, efficiency=eff)
+        print(
+            f"{row['ranks']:5d} {row['population']:6d} {row['analyses']:9d} "
+            f"{row['seconds']:9.3f} {sp:8.2f} {eff:6.2f} {row['master_overhead_us']:14.0f}"
+        )
+    (args.out_dir / f"{label}-summary.json").write_text(json.dumps(rows, indent=1))
+    del t0
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
