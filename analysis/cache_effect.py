@@ -55,8 +55,10 @@ def main() -> None:
         g, n, cpu = TABLE3_STATS[label]
         g0, n0, cpu0 = TABLE3_STATS["paper GA (no table)"]
         rows.append(["paper Table 3 (passive)", s, g, n, None, cpu, n / n0, cpu / cpu0, True])
-    text = "## Cache scope: analyses and time (cf. paper Table 3)\n\n"
-    write_text(out / "cache_effect.md", text + markdown(header, rows, 4))
+    text = "## Cache scope: analyses and time (cf. paper Table 3)\n\n" + markdown(header, rows, 4)
+    text += "\nWall time: the sum of the generations' wall_time (the paper: CPU time). Runs that\n"
+    text += "take a fraction of a second give noisy time ratios; the analysis counts are exact.\n"
+    write_text(out / "cache_effect.md", text)
     write_csv(out / "cache_effect.csv", header, rows)
 
     plt = pyplot()

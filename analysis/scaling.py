@@ -1,0 +1,171 @@
+"""Plot scaling runs: speedup, parallel efficiency and the per-rank time breakdown.
+
+Reads run logs written by ``scaling_run.py`` (any mix of rank counts of one
+job), draws the measured speedup beside the ideal line, a fitted Amdahl serial
+fraction and the master/worker model of ``distga.perfmodel`` (fitted to the
+1-rank run's analysis cost and master overhead and to a measured message
+round trip), plus a stacked bar of busy / communication / idle seconds per
+rank of the largest run. Writes ``scaling.png``, ``scaling.md`` and a table of
+the model's predicted efficiency at 16 to 1024 ranks.
+
+    python analysis/scaling.py runs/scaling/strong-n*.h5 --out runs/scaling [--msg-seconds 2e-5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from distga.perfmodel import (  # noqa: E402
+    Figures,
+    amdahl_fit,
+    amdahl_speedup,
+    efficiency,
+    master_bound_ranks,
+)
+from distga.runlog import RunReader  # noqa: E402
+
+PREDICT = (16, 64, 256, 1024)
+
+
+def load(paths):
+    rows = []
+    for p in paths:
+        with RunReader(p) as r:
+            pop = r.population(0)
+            t = r.timing()
+            rows.append(
+                {
+                    "file": Path(p).name,
+                    "ranks": int(r.attrs["n_ranks"]),
+                    "seconds": float(pop["wall_time"].sum()),
+                    "generations": r.generations,
+                    "analyses": int(pop["new_analyses"].sum()),
+                    "busy": t["rank_busy"].sum(axis=0),
+                    "comm": t["rank_comm"].sum(axis=0),
+                    "idle": t["rank_idle"].sum(axis=0),
+                    "designs": t["rank_designs"].sum(axis=0),
+                    "master": float(t["master_overhead"].mean()),
+                }
+            )
+    return sorted(rows, key=lambda r: r["ranks"])
+
+
+def measure_message_seconds() -> float:
+    """Round trip of a task and its result between two ranks, with this environment's MPI."""
+    exe = Path(sys.executable).parent / "mpiexec"
+    ver = subprocess.run([str(exe), "--version"], capture_output=True, text=True).stdout
+    extra = ["--allow-run-as-root", "--oversubscribe"] if "Open MPI" in ver else []
+    out = subprocess.run(
+        [str(exe), *extra, "-n", "2", sys.executable, "-m", "distga.parallel.pingpong"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])["task_roundtrip_s"]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("runs", nargs="+")
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument(
+        "--msg-seconds",
+        type=float,
+        default=None,
+        help="task round trip [s] (default: measured now with mpiexec -n 2)",
+    )
+    ap.add_argument("--title", default="")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = load(args.runs)
+    ranks = np.array([r["ranks"] for r in rows])
+    secs = np.array([r["seconds"] for r in rows])
+    base = rows[0]
+    t1 = base["seconds"] * base["ranks"]  # work-equivalent single-rank time
+    speedup = t1 / secs
+    eff = speedup / ranks
+    s = amdahl_fit(ranks, secs)
+    t_msg = args.msg_seconds if args.msg_seconds is not None else measure_message_seconds()
+    per_gen = base["analyses"] / base["generations"]
+    t_a = float(base["busy"].sum() / max(base["designs"].sum(), 1))
+    fig_in = Figures(
+        t_analysis=t_a, t_master=base["master"], t_msg=t_msg, analyses=int(round(per_gen))
+    )
+    grid = np.unique(np.concatenate([ranks, np.geomspace(1, max(1024, ranks.max()), 40)]))
+
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax[0].plot(ranks, speedup, "o-", label="measured")
+    ax[0].plot(
+        grid[grid <= max(ranks.max(), 2) * 2],
+        grid[grid <= max(ranks.max(), 2) * 2],
+        "k--",
+        lw=0.8,
+        label="ideal",
+    )
+    g2 = grid[grid <= max(ranks.max(), 2) * 2]
+    ax[0].plot(g2, amdahl_speedup(s, g2), ":", label=f"Amdahl, serial fraction {s:.3f}")
+    ax[0].plot(g2, g2 * efficiency(fig_in, g2), "-.", label="master/worker model")
+    ax[0].set(xlabel="ranks", ylabel="speedup", title=args.title or "strong scaling")
+    ax[0].legend(fontsize=8)
+    ax[1].semilogx(grid, efficiency(fig_in, grid), "-.", label="model, 1 population")
+    for k in (4, 16):
+        gk = grid[grid >= k]
+        ax[1].semilogx(gk, efficiency(fig_in, gk, islands=k), label=f"model, {k} islands")
+    ax[1].semilogx(ranks, eff, "o", color="C0", label="measured")
+    ax[1].set(xlabel="ranks", ylabel="parallel efficiency", ylim=(0, 1.05))
+    ax[1].legend(fontsize=8)
+    big = rows[-1]
+    idx = np.arange(big["ranks"])
+    ax[2].bar(idx, big["busy"], label="busy (analysis)")
+    ax[2].bar(idx, big["comm"], bottom=big["busy"], label="communication")
+    ax[2].bar(idx, big["idle"], bottom=big["busy"] + big["comm"], label="idle")
+    ax[2].set(xlabel="rank", ylabel="seconds", title=f"{big['ranks']} ranks: time per rank")
+    ax[2].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out / "scaling.png", dpi=100)
+
+    lines = [
+        f"# Scaling: {args.title or rows[0]['file']}",
+        "",
+        "| ranks | seconds | speedup | efficiency | busy s | comm s | idle s |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r, sp, e in zip(rows, speedup, eff):
+        lines.append(
+            f"| {r['ranks']} | {r['seconds']:.3f} | {sp:.2f} | {e:.2f} | "
+            f"{r['busy'].sum():.3f} | {r['comm'].sum():.4f} | {r['idle'].sum():.3f} |"
+        )
+    lines += [
+        "",
+        f"Amdahl serial fraction {s:.4f}. Model inputs: analysis {t_a * 1e3:.3f} ms, "
+        f"master {fig_in.t_master * 1e6:.0f} us a generation, task round trip "
+        f"{t_msg * 1e6:.1f} us, {fig_in.analyses} analyses a generation; the master "
+        f"saturates beyond about {master_bound_ranks(fig_in):.0f} ranks "
+        f"(1 population).",
+        "",
+        "| ranks | model efficiency, 1 population | 4 islands | 16 islands |",
+        "| --- | --- | --- | --- |",
+    ]
+    for n in PREDICT:
+        e1 = float(efficiency(fig_in, n))
+        e4 = float(efficiency(fig_in, n, islands=4))
+        e16 = float(efficiency(fig_in, n, islands=16))
+        lines.append(f"| {n} | {e1:.2f} | {e4:.2f} | {e16:.2f} |")
+    (args.out / "scaling.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

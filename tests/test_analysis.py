@@ -1,0 +1,293 @@
+"""analysis/: every script runs on tiny runs, writes a figure and tables equal to the run logs."""
+
+import ast
+import csv
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from distga.runlog import RunLogError, RunReader
+
+REPO = Path(__file__).resolve().parents[1]
+ANALYSIS = REPO / "analysis"
+SCRIPTS = sorted(p.stem for p in ANALYSIS.glob("*.py") if p.stem != "common")
+ACTIVE = REPO / "jobs" / "paper-active.toml"
+TINY = ["--set", "ga.population=20", "--set", "ga.max_generations=4"]
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def script(name, *args, check=True, timeout=120):
+    cmd = [sys.executable, str(ANALYSIS / f"{name}.py"), *map(str, args)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    if check:
+        assert p.returncode == 0, p.stdout + p.stderr
+    return p
+
+
+def table(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def log(path):
+    with RunReader(path) as r:
+        pops = [r.population(i) for i in range(r.n_islands)]
+        return {
+            "generations": r.generations,
+            "analyses": sum(int(p["new_analyses"].sum()) for p in pops),
+            "hits": sum(int(p["cache_hits"].sum()) for p in pops),
+            "wall": float(pops[0]["wall_time"].sum()),
+            "best": r.best(),
+            "names": r.names,
+            "pops": pops,
+        }
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """make_figures.py end to end on tiny jobs: seeds 1-2 of both jobs, cache set of seed 1."""
+    root = tmp_path_factory.mktemp("figures")
+    runs, out = root / "runs", root / "out"
+    args = ["--seeds", 2, "--cache-seeds", 1, "--runs-dir", runs, "--out", out, *TINY]
+    script("make_figures", *args, timeout=300)
+    return runs, out
+
+
+def run_path(runs: Path, label: str) -> Path:
+    """The run log behind a table's run label (a file stem, or folder/stem where ambiguous)."""
+    folder, _, stem = label.rpartition("/")
+    return runs / (folder or "study") / f"{stem}.h5"
+
+
+def test_every_script_has_help():
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(ANALYSIS / f"{s}.py"), "--help"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for s in SCRIPTS
+    ]
+    for s, p in zip(SCRIPTS, procs):
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 0 and "usage:" in out, (s, err)
+    assert {"convergence", "response", "tables", "cache_effect", "diversity"} <= set(SCRIPTS)
+    assert {"study", "study_summary", "make_figures"} <= set(SCRIPTS)
+
+
+def test_no_script_imports_mpi4py_or_h5py():
+    for path in ANALYSIS.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                mods = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                mods = [node.module or ""]
+            else:
+                continue
+            for m in mods:
+                assert m.split(".")[0] not in ("mpi4py", "h5py"), (path.name, m)
+                assert not m.startswith("distga.parallel"), (path.name, m)
+
+
+def test_figures_and_tables_are_written(made):
+    _, out = made
+    for name in ("convergence", "response", "cache_effect", "diversity"):
+        data = (out / f"{name}.png").read_bytes()
+        assert data.startswith(PNG) and len(data) > 5000, name
+    for name in ("tables", "cache_effect", "study"):
+        assert "| --- |" in (out / f"{name}.md").read_text()
+    for name in ("convergence", "response", "tables", "cache_effect", "diversity", "study"):
+        assert len(table(out / f"{name}.csv")) > 0
+
+
+def test_convergence_equals_the_log(made):
+    runs, out = made
+    rows = table(out / "convergence.csv")
+    labels = sorted({r["run"] for r in rows})
+    assert labels == ["paper-active-seed1", "paper-active-seed2"]
+    for label in labels:
+        d = log(run_path(runs, label))
+        pop = d["pops"][0]
+        mine = [r for r in rows if r["run"] == label]
+        assert [int(r["generation"]) for r in mine] == list(range(1, d["generations"] + 1))
+        for g, r in enumerate(mine):
+            i = pop["best_index"][g]
+            assert float(r["best_f"]) == pop["objective"][g, i]
+            feasible = bool((pop["constraints"][g, i] <= 0).all() and not pop["diverged"][g, i])
+            assert r["feasible"] == str(feasible)
+            obj = pop["objective"][g]
+            assert float(r["median"]) == np.median(obj[np.isfinite(obj)])
+
+
+def test_response_equals_the_log(made):
+    runs, out = made
+    rows = table(out / "response.csv")
+    assert sorted(r["variant"] for r in rows) == ["active", "passive"]
+    for r in rows:
+        best = log(run_path(runs, r["run"]))["best"]
+        k = int(np.argmax(best["peaks"]))
+        assert int(r["profile"]) == k + 1 and float(r["wavelength_m"]) == (24.4, 3.05)[k]
+        assert float(r["peak"]) == best["peaks"][k]
+        assert float(r["peak_recomputed"]) == pytest.approx(best["peaks"][k], rel=1e-9)
+    # the study's best run of each variant: feasible first, then the lowest f
+    for variant in ("active", "passive"):
+        bests = [log(p)["best"] for p in sorted(runs.glob(f"study/*{variant}*.h5"))]
+        (r,) = [r for r in rows if r["variant"] == variant]
+        b = log(run_path(runs, r["run"]))["best"]
+        key = [(not x["feasible"], x["objective"]) for x in bests]
+        assert (not b["feasible"], b["objective"]) == min(key)
+
+
+def test_tables_equal_the_log(made):
+    runs, out = made
+    rows = table(out / "tables.csv")
+    md = (out / "tables.md").read_text()
+    columns = {r["column"] for r in rows}
+    assert {"paper run 5", "paper GA (search table)", "paper GA (no table)"} <= columns
+    ours = sorted(c for c in columns if not c.startswith("paper "))
+    assert ours == [
+        "cache-generation/paper-passive-seed1",
+        "cache-none/paper-passive-seed1",
+        "paper-active-seed1",
+        "paper-active-seed2",
+    ]
+    for label in ours:
+        d = log(run_path(runs, label))
+        q = {r["quantity"]: r["value"] for r in rows if r["column"] == label}
+        b = d["best"]
+        for name, x in zip(d["names"], b["design"]):
+            assert float(q[name]) == x
+        peaks = [float(v) for k, v in q.items() if k.startswith("peak profile")]
+        assert peaks == list(b["peaks"])
+        assert float(q["f [m/s^2]"]) == b["objective"]
+        assert int(q["generations"]) == d["generations"]
+        assert int(q["analyses"]) == d["analyses"]
+        assert float(q["time [s] (paper: CPU)"]) == d["wall"]
+        assert f"| {b['objective']:.6g} |" in md and f"| {d['analyses']} |" in md
+    paper5 = {r["quantity"]: r["value"] for r in rows if r["column"] == "paper run 5"}
+    assert paper5["analyses"] == "2558" and float(paper5["f [m/s^2]"]) == 0.3705
+
+
+def test_cache_effect_equals_the_log(made):
+    runs, out = made
+    rows = table(out / "cache_effect.csv")
+    for job in ("paper-active", "paper-passive"):
+        mine = {r["scope"]: r for r in rows if r["group"] == f"{job} seed 1"}
+        assert sorted(mine) == ["generation", "none", "run"]
+        logs = {
+            s: log(runs / ("study" if s == "run" else f"cache-{s}") / f"{job}-seed1.h5")
+            for s in mine
+        }
+        for s, r in mine.items():
+            d = logs[s]
+            assert int(r["generations"]) == d["generations"]
+            assert int(r["analyses"]) == d["analyses"] and int(r["cache hits"]) == d["hits"]
+            assert float(r["wall [s]"]) == d["wall"]
+            assert float(r["analyses / none"]) == d["analyses"] / logs["none"]["analyses"]
+            assert r["identical history"] == "True"
+        assert logs["none"]["analyses"] == 20 * logs["none"]["generations"]
+    paper = [r for r in rows if r["group"].startswith("paper Table 3")]
+    assert [r["analyses"] for r in paper] == ["2500", "1436"]
+
+
+def test_diversity_equals_the_log(made):
+    runs, out = made
+    rows = table(out / "diversity.csv")
+    labels = {"paper-active-seed1", "paper-active-seed2", "paper-passive-seed1"}
+    assert {r["run"] for r in rows} == labels
+    for r in rows:
+        pop = log(run_path(runs, r["run"]))["pops"][0]
+        g = int(r["generation"]) - 1
+        G = pop["genomes"][g]
+        d = (G[:, None, :] != G[None, :, :]).sum(axis=2)
+        pairs = d[np.triu_indices(len(G), 1)]
+        assert float(r["mean_hamming_bits"]) == pytest.approx(pairs.mean(), rel=1e-12)
+        assert float(r["best_share"]) == pop["best_share"][g]
+        assert float(r["stop_share"]) == 0.3
+
+
+def test_study_summary_equals_the_logs(made):
+    runs, out = made
+    rows = table(out / "study.csv")
+    for job in ("paper-active", "paper-passive"):
+        logs = [log(p) for p in sorted(runs.glob(f"study/{job}-seed*.h5"))]
+        assert len(logs) == 2
+        values = {
+            "f": [d["best"]["objective"] for d in logs],
+            "generations": [d["generations"] for d in logs],
+            "analyses": [d["analyses"] for d in logs],
+            "wall_s": [d["wall"] for d in logs],
+        }
+        for key, v in values.items():
+            (r,) = [r for r in rows if (r["job"], r["source"], r["quantity"]) == (job, "ours", key)]
+            assert int(r["runs"]) == 2
+            got = [float(r[s]) for s in ("min", "median", "max", "mean")]
+            assert got == [min(v), float(np.median(v)), max(v), float(np.mean(v))]
+    (r,) = [
+        r for r in rows if (r["job"], r["source"], r["quantity"]) == ("paper-active", "paper", "f")
+    ]
+    assert int(r["runs"]) == 5 and float(r["min"]) == 0.3705 and float(r["max"]) == 0.385
+
+
+def test_study_skips_finished_runs_and_refuses_another_job(made, tmp_path):
+    runs, _ = made
+    again = script("study", "--jobs", ACTIVE, "--seeds", 2, "--out-dir", runs / "study", *TINY)
+    assert again.stdout.count(": skip") == 2
+    other = ["--jobs", ACTIVE, "--seeds", 1, "--out-dir", runs / "study"]
+    other = script("study", *other, "--set", "ga.population=22", check=False)
+    assert other.returncode != 0 and "different job" in other.stderr
+    (tmp_path / "paper-active-seed1.h5").write_bytes(b"not a run log")
+    fresh = script("study", "--jobs", ACTIVE, "--seeds", 1, "--out-dir", tmp_path, *TINY)
+    assert ": overwrite" in fresh.stdout
+    with RunReader(tmp_path / "paper-active-seed1.h5") as r:
+        assert r.status in ("converged", "max_generations") and r.attrs["seed"] == 1
+
+
+def test_islands_run_gives_one_line_per_island(tmp_path):
+    job = REPO / "jobs" / "islands-ring.toml"
+    if not job.exists():
+        pytest.skip("no island job")
+    out = tmp_path / "isl.h5"
+    cmd = [sys.executable, "-m", "distga", "run", str(job), "--out", str(out), "--quiet"]
+    cmd += ["--set", "ga.population=10", "--set", "ga.max_generations=3"]
+    subprocess.run(cmd, check=True, timeout=120, capture_output=True)
+    script("convergence", out, "--spread", "--out", tmp_path)
+    script("diversity", out, "--out", tmp_path)
+    with RunReader(out) as r:
+        n, g = r.n_islands, r.generations
+    for name in ("convergence", "diversity"):
+        rows = table(tmp_path / f"{name}.csv")
+        assert sorted({int(r["population"]) for r in rows}) == list(range(n))
+        assert len(rows) == n * g
+
+
+def test_study_resumes_an_interrupted_run(tmp_path):
+    out = tmp_path / "paper-active-seed1.h5"
+    sets = ["--set", "ga.max_generations=10", "--set", "problem.repeat=20"]  # ~0.1 s a generation
+    cmd = [sys.executable, "-m", "distga", "run", str(ACTIVE), "--out", str(out), "--seed", "1"]
+    p = subprocess.Popen(cmd + sets + ["--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            with RunReader(out) as r:
+                if r.generations >= 1:
+                    break
+        except RunLogError:
+            pass
+        time.sleep(0.01)
+    p.send_signal(signal.SIGTERM)
+    p.communicate(timeout=60)
+    with RunReader(out) as r:
+        if r.status != "interrupted":
+            pytest.skip(f"the run ended ({r.status}) before the signal")
+        done = r.generations
+    resumed = script("study", "--jobs", ACTIVE, "--seeds", 1, "--out-dir", tmp_path, *sets)
+    assert ": resume" in resumed.stdout
+    with RunReader(out) as r:
+        assert r.status == "max_generations" and r.generations == 10 > done
