@@ -22,7 +22,7 @@ from .config import Job, job_from_text
 from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
 from .problems import Evaluation, make_problem
-from .runlog import RunReader, RunWriter, repair
+from .runlog import BackgroundWriter, RunReader, RunWriter, repair
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 
@@ -171,39 +171,30 @@ class Runner:
         )
 
     def _record(
-        self,
-        writer: RunWriter,
-        gen: Generation,
-        rng,
-        seconds: float,
-        timing,
-        master_overhead: float,
+        self, writer, gen: Generation, rng, seconds: float, timing, master_overhead: float
     ) -> None:
+        """Queue generation ``gen`` for the run log (written on the writer's thread)."""
         e = gen.evaluation
         row = gen.generation - 1
-        writer.append_population(
-            0,
-            row,
-            {
-                "genomes": gen.genomes,
-                "designs": gen.designs,
-                "fitness": gen.fitness,
-                "objective": e.objective,
-                "diverged": e.diverged,
-                "constraints": e.constraints,
-                "peaks": e.peaks,
-                "new_analyses": self.cached.last_new,
-                "cache_hits": self.cached.last_hits,
-                "best_index": gen.best_index,
-                "best_share": gen.best_share,
-                "wall_time": seconds,
-                "rng_state": _rng_json(rng),
-            },
-        )
-        writer.append_timing(row, timing, master_overhead)
+        data = {
+            "genomes": gen.genomes,
+            "designs": gen.designs,
+            "fitness": gen.fitness,
+            "objective": e.objective,
+            "diverged": e.diverged,
+            "constraints": e.constraints,
+            "peaks": e.peaks,
+            "new_analyses": self.cached.last_new,
+            "cache_hits": self.cached.last_hits,
+            "best_index": gen.best_index,
+            "best_share": gen.best_share,
+            "wall_time": seconds,
+            "rng_state": _rng_json(rng),
+        }
         b = best_candidate(gen)
+        improved = None
         if self.best is None or _better(gen, b, self.best):
-            self.best = {
+            self.best = improved = {
                 "design": gen.designs[b].copy(),
                 "genome": gen.genomes[b].copy(),
                 "objective": float(e.objective[b]),
@@ -214,8 +205,15 @@ class Runner:
                 "population": 0,
                 "feasible": bool(e.feasible[b]),
             }
-            writer.set_best(**self.best)
-        writer.commit(gen.generation)
+
+        def write(w: RunWriter) -> None:
+            w.append_population(0, row, data)
+            w.append_timing(row, timing, master_overhead)
+            if improved is not None:
+                w.set_best(**improved)
+            w.commit(row + 1)
+
+        writer.submit(write)
 
     # -- resume ------------------------------------------------------------
     def _restore(self, reader: RunReader, rng: np.random.Generator) -> Generation:
@@ -273,7 +271,7 @@ class Runner:
                 self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
                 return self._result(status, last.stop_reason, last.generation, 0.0)
             repair(self.out)
-            writer = RunWriter.reopen(self.out)
+            writer = BackgroundWriter(RunWriter.reopen(self.out))
             writer.set_status("running")
             if last.stop_reason is not None:  # it had finished but was not marked so
                 writer.set_status(_status_of(last.stop_reason), last.stop_reason)
@@ -283,7 +281,7 @@ class Runner:
                 )
         else:
             self.prefill_cache()
-            writer = self._new_writer(compile_seconds)
+            writer = BackgroundWriter(self._new_writer(compile_seconds))
         if not self.quiet:
             self.print(
                 f"compile/load {compile_seconds:.2f} s on {self.evaluator.n_ranks} "

@@ -141,6 +141,7 @@ def assess(
     evaluation,
     config: GAConfig,
     fitness_config: FitnessConfig,
+    designs: np.ndarray | None = None,
 ) -> Generation:
     """Fitness, best design, its share and the stop decision of an evaluated generation."""
     fitness = penalised_fitness(
@@ -155,9 +156,9 @@ def assess(
         bool(evaluation.feasible[best]),
         config,
     )
-    return Generation(
-        generation, genomes, encoding.decode(genomes), evaluation, fitness, best, share, reason
-    )
+    if designs is None:
+        designs = encoding.decode(genomes)
+    return Generation(generation, genomes, designs, evaluation, fitness, best, share, reason)
 
 
 def evolve(
@@ -195,5 +196,6 @@ def evolve(
             evaluate(genomes, designs),
             config,
             fitness_config,
+            designs,
         )
         yield last

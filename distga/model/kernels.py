@@ -314,9 +314,12 @@ def analyse_batch(X, wavelengths, dt, n_steps):
     return analyse_batch_on(X, r0, rh, qs, nf, dt)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def analyse_batch_on(X, r0, rh, qs, n_forced, dt):
-    """``analyse_batch`` on a precomputed ``road_table`` (the fast path for repeated calls)."""
+    """``analyse_batch`` on a precomputed ``road_table`` (the fast path for repeated calls).
+
+    Releases the GIL, so the run log can be written by another thread meanwhile.
+    """
     n = X.shape[0]
     npro = r0.shape[0]
     n_steps = rh.shape[1]

@@ -8,6 +8,7 @@ from .hdf5 import (
     FORMAT,
     FORMAT_VERSION,
     STATUSES,
+    BackgroundWriter,
     RunLogError,
     RunReader,
     RunWriter,
@@ -16,6 +17,7 @@ from .hdf5 import (
 )
 
 __all__ = [
+    "BackgroundWriter",
     "FORMAT",
     "FORMAT_VERSION",
     "STATUSES",

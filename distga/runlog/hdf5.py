@@ -71,9 +71,15 @@ class RunLogError(Exception):
 
 
 class _Rows:
-    """Fast row appends to a dataset whose first axis is the generation (low-level h5py)."""
+    """Fast row writes to a dataset whose first axis is the generation (low-level h5py).
 
-    __slots__ = ("ds", "tail", "dtype", "mspace", "length")
+    The extent grows in blocks of ``BLOCK`` rows (an extent change is a metadata
+    update, as costly as the write itself); rows past the commit marker are not
+    part of the run, and ``trim`` cuts the extent to the committed rows at close.
+    """
+
+    BLOCK = 64
+    __slots__ = ("ds", "tail", "dtype", "mspace", "fspace", "length", "zeros")
 
     def __init__(self, ds: h5py.Dataset) -> None:
         self.ds = ds
@@ -81,16 +87,24 @@ class _Rows:
         self.dtype = ds.dtype
         self.mspace = h5py.h5s.create_simple((1, *self.tail))
         self.length = ds.shape[0]
+        self.fspace = ds.id.get_space()
+        self.zeros = (0,) * len(self.tail)
 
     def put(self, row: int, value) -> None:
         dsid = self.ds.id
         if row >= self.length:
-            dsid.set_extent((row + 1, *self.tail))
-            self.length = row + 1
-        fspace = dsid.get_space()
-        fspace.select_hyperslab((row, *(0 for _ in self.tail)), (1, *self.tail))
+            self.length = (row // self.BLOCK + 1) * self.BLOCK
+            dsid.set_extent((self.length, *self.tail))
+            self.fspace = dsid.get_space()
+        self.fspace.select_hyperslab((row, *self.zeros), (1, *self.tail))
         arr = np.ascontiguousarray(value, dtype=self.dtype).reshape((1, *self.tail))
-        dsid.write(self.mspace, fspace, arr)
+        dsid.write(self.mspace, self.fspace, arr)
+
+    def trim(self, rows: int) -> None:
+        if self.length != rows:
+            self.ds.id.set_extent((rows, *self.tail))
+            self.length = rows
+            self.fspace = self.ds.id.get_space()
 
 
 class RunWriter:
@@ -223,6 +237,7 @@ class RunWriter:
         self._pop_rows = [{name: _Rows(g[name]) for name in _PER_GENERATION} for g in self.pops]
         self._timing_rows = {name: _Rows(ds) for name, ds in self.timing.items()}
         self._best = {name: ds for name, ds in self.best.items()}
+        self._marker = None  # opened after the switch to SWMR, which refuses open attributes
 
     def append_population(self, island: int, row: int, data: dict) -> None:
         """Write generation ``row`` (0-based) of population ``island``; not yet committed."""
@@ -262,7 +277,9 @@ class RunWriter:
         readers trust them; the second puts the marker on disk.
         """
         self.f.flush()
-        self.f.attrs["generations"] = generations
+        if self._marker is None:
+            self._marker = h5py.h5a.open(self.f.id, b"generations")
+        self._marker.write(np.array(generations, dtype=np.int64))
         self.f.flush()
         self.generations = generations
 
@@ -277,8 +294,54 @@ class RunWriter:
         self.f.attrs[key] = value
 
     def close(self) -> None:
+        """Cut every dataset to the committed generations and close the file."""
         if self.f.id.valid:
-            self.f.close()
+            try:
+                for rows in [*self._pop_rows, self._timing_rows]:
+                    for r in rows.values():
+                        r.trim(self.generations)
+            finally:
+                self._marker = None
+                self.f.close()
+
+
+class BackgroundWriter:
+    """Run a ``RunWriter``'s appends on one background thread, one generation at a time.
+
+    ``submit(fn)`` first waits for the previous generation's write (so at most one
+    generation is ever pending, and a kill loses at most it and the one being
+    computed), then starts ``fn(writer)`` on the thread and returns; the kernels
+    release the GIL, so the write overlaps the next generation's analysis. An
+    error in a write is raised by the next ``submit`` or ``drain``. Every other
+    method drains first and then runs on the caller's thread.
+    """
+
+    def __init__(self, writer: RunWriter) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.writer = writer
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="distga-runlog")
+        self._pending = None
+
+    def submit(self, fn) -> None:
+        self.drain()
+        self._pending = self._pool.submit(fn, self.writer)
+
+    def drain(self) -> None:
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()
+
+    def set_status(self, status: str, stop_reason: str = "") -> None:
+        self.drain()
+        self.writer.set_status(status, stop_reason)
+
+    def close(self) -> None:
+        try:
+            self.drain()
+        finally:
+            self._pool.shutdown(wait=True)
+            self.writer.close()
 
 
 def _open_read(path) -> h5py.File:
