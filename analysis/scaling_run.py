@@ -59,6 +59,13 @@ def main(argv=None) -> int:
     ap.add_argument("--label", default=None, help="file prefix (default strong/weak)")
     ap.add_argument("--set", action="append", default=[], dest="overrides")
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="run the sweep this many times, interleaved, and keep each rank "
+        "count's fastest run (shared machines are noisy)",
+    )
     args = ap.parse_args(argv)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     launcher = args.launcher or default_launcher()
@@ -68,29 +75,38 @@ def main(argv=None) -> int:
         from distga.config import load_job
 
         base_pop = load_job(args.job, args.overrides).values["ga"]["population"]
-    rows = []
-    for n in args.ranks:
-        out = args.out_dir / f"{label}-n{n}.h5"
-        cmd = shlex.split(launcher.format(n=n)) + [
-            str(BIN / "distga"),
-            "run",
-            args.job,
-            "--out",
-            str(out),
-            "--overwrite",
-            "--quiet",
-        ]
-        for o in args.overrides:
-            cmd += ["--set", o]
-        if args.weak:
-            cmd += ["--set", f"ga.population={base_pop * n}"]
-        if args.seed is not None:
-            cmd += ["--seed", str(args.seed)]
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0:
-            sys.stderr.write(r.stdout + r.stderr)
-            return r.returncode
-        rows.append(summarise(out))
+    best: dict[int, dict] = {}
+    for rep in range(args.repeats):
+        for n in args.ranks:
+            out = args.out_dir / f"{label}-n{n}.h5"
+            tmp = out.with_name(f"{out.stem}.try{rep}.h5")
+            cmd = shlex.split(launcher.format(n=n)) + [
+                str(BIN / "distga"),
+                "run",
+                args.job,
+                "--out",
+                str(tmp),
+                "--overwrite",
+                "--quiet",
+            ]
+            for o in args.overrides:
+                cmd += ["--set", o]
+            if args.weak:
+                cmd += ["--set", f"ga.population={base_pop * n}"]
+            if args.seed is not None:
+                cmd += ["--seed", str(args.seed)]
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            if r.returncode != 0:
+                sys.stderr.write(r.stdout + r.stderr)
+                return r.returncode
+            row = summarise(tmp)
+            if n not in best or row["seconds"] < best[n]["seconds"]:
+                tmp.replace(out)
+                row["file"] = str(out)
+                best[n] = row
+            else:
+                tmp.unlink()
+    rows = [best[n] for n in args.ranks]
     t0 = rows[0]["seconds"] * (rows[0]["ranks"] if not args.weak else 1)
     print(
         f"{'ranks':>5} {'pop':>6} {'analyses':>9} {'seconds':>9} {'speedup':>8} "

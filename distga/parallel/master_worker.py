@@ -133,9 +133,13 @@ class MasterWorkerEvaluator:
         return [(int(s), int(e - s)) for s, e in zip(starts, ends)]
 
     def _guided(self, remaining: int, cap: int | None = None) -> int:
-        """Guided self-scheduling: a chunk of about remaining / (2 ranks), in whole lanes."""
-        size = -(-remaining // (2 * self.n_ranks))
-        size = max(LANES, -(-size // LANES) * LANES)
+        """Guided self-scheduling: about remaining / (2 x ranks x PREFETCH), whole lanes.
+
+        Rounded down to a multiple of the lane count (at least one lane), so the
+        chunks that workers hold in advance never add up to more than their share.
+        """
+        size = remaining // (2 * self.n_ranks * PREFETCH) // LANES * LANES
+        size = max(LANES, size)
         if cap is not None:
             size = min(size, cap)
         return min(size, remaining)
