@@ -1,0 +1,65 @@
+"""Islands against one population of the same total size and the same analysis budget.
+
+Runs ``--seeds`` seeds of each layout (1 island of P, 2 of P/2, 4 of P/4) for a
+fixed number of generations with no cache, so every layout spends exactly
+generations x P analyses, and prints best f (median, best) and analyses.
+
+    python analysis/islands_study.py --seeds 10 --out-dir runs/islands [--ranks 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from distga.runlog import RunReader
+
+BIN = Path(sys.executable).parent
+JOB = Path(__file__).resolve().parents[1] / "jobs" / "islands-ring.toml"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--population", type=int, default=100, help="total over the islands")
+    ap.add_argument("--generations", type=int, default=40)
+    ap.add_argument("--islands", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--out-dir", type=Path, required=True)
+    ap.add_argument("--ranks", type=int, default=1)
+    args = ap.parse_args(argv)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    lines = ["| layout | best f median | best f best | best f worst | feasible | analyses |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for k in args.islands:
+        fs, feas, analyses = [], [], []
+        for seed in range(1, args.seeds + 1):
+            out = args.out_dir / f"islands{k}-seed{seed}.h5"
+            cmd = [str(BIN / "distga"), "run", str(JOB), "--out", str(out), "--overwrite",
+                   "--quiet", "--seed", str(seed), "--set", f"islands.count={k}",
+                   "--set", f"ga.population={args.population // k}",
+                   "--set", f"ga.max_generations={args.generations}",
+                   "--set", "ga.stop_share=1.0", "--set", "cache.scope=none"]
+            if args.ranks > 1:
+                cmd = [str(BIN / "mpiexec"), "-n", str(args.ranks)] + cmd
+            subprocess.run(cmd, check=True)
+            with RunReader(out) as r:
+                b = r.best()
+                fs.append(b["objective"])
+                feas.append(b["feasible"])
+                analyses.append(sum(int(r.dataset(i, "new_analyses").sum())
+                                    for i in range(r.n_islands)))
+        f = np.array(fs)
+        lines.append(f"| {k} x {args.population // k} | {np.median(f):.4f} | {f.min():.4f} | "
+                     f"{f.max():.4f} | {np.mean(feas):.0%} | {int(np.median(analyses))} |")
+    text = "\n".join(lines)
+    (args.out_dir / "islands_study.md").write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,63 @@
+"""The performance model, the scaling runner and its plots (tiny runs, 1 and 2 ranks)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from distga.perfmodel import (
+    Figures,
+    amdahl_fit,
+    amdahl_speedup,
+    efficiency,
+    generation_time,
+    master_bound_ranks,
+)
+from mpi_util import REPO
+
+
+def test_amdahl_fit_recovers_the_serial_fraction():
+    n = np.array([1, 2, 4, 8, 16])
+    t = 10.0 * (0.07 + 0.93 / n)
+    assert abs(amdahl_fit(n, t) - 0.07) < 1e-12
+    assert np.allclose(amdahl_speedup(0.07, n), t[0] / t)
+
+
+def test_master_worker_model_limits():
+    f = Figures(t_analysis=1e-3, t_master=1e-3, t_msg=2e-5, analyses=100)
+    # one rank: the master's time plus all the work
+    assert generation_time(f, 1) == pytest.approx(1e-3 + 0.1)
+    e = efficiency(f, np.array([1, 2, 16, 1024]))
+    assert e[0] == pytest.approx(1.0) and (np.diff(e) < 0).all()
+    # past n* the master's message handling sets the pace: time stops falling
+    nstar = master_bound_ranks(f)
+    assert nstar == pytest.approx(0.1 / (13 * 2e-5))
+    assert generation_time(f, 10 * nstar) == pytest.approx(generation_time(f, 20 * nstar))
+    # islands multiply the work and the master time alike but split the messages
+    assert master_bound_ranks(f, islands=4) == pytest.approx(4 * nstar)
+
+
+@pytest.mark.mpi
+def test_scaling_runner_and_plots(tmp_path):
+    out = tmp_path / "sc"
+    r = subprocess.run([sys.executable, str(REPO / "analysis" / "scaling_run.py"), "--job",
+                        str(REPO / "jobs" / "scaling-cost.toml"), "--ranks", "1", "2",
+                        "--out-dir", str(out), "--set", "problem.repeat=1",
+                        "--set", "ga.max_generations=3", "--set", "ga.population=32"],
+                       capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads((out / "strong-summary.json").read_text())
+    assert [x["ranks"] for x in rows] == [1, 2]
+    assert all(x["analyses"] == 3 * 32 for x in rows)  # no cache: a fixed workload
+    r = subprocess.run([sys.executable, str(REPO / "analysis" / "scaling.py"),
+                        str(out / "strong-n1.h5"), str(out / "strong-n2.h5"), "--out", str(out),
+                        "--msg-seconds", "2e-5"],
+                       capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert (out / "scaling.png").stat().st_size > 10_000
+    md = (out / "scaling.md").read_text()
+    assert "| 1024 |" in md and "serial fraction" in md
+    speedup = rows[0]["seconds"] / rows[1]["seconds"]
+    assert f"{speedup:.2f}" in md
