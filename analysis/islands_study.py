@@ -32,17 +32,35 @@ def main(argv=None) -> int:
     ap.add_argument("--ranks", type=int, default=1)
     args = ap.parse_args(argv)
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    lines = ["| layout | best f median | best f best | best f worst | feasible | analyses |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| layout | best f median | best f best | best f worst | feasible | analyses |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for k in args.islands:
         fs, feas, analyses = [], [], []
         for seed in range(1, args.seeds + 1):
             out = args.out_dir / f"islands{k}-seed{seed}.h5"
-            cmd = [str(BIN / "distga"), "run", str(JOB), "--out", str(out), "--overwrite",
-                   "--quiet", "--seed", str(seed), "--set", f"islands.count={k}",
-                   "--set", f"ga.population={args.population // k}",
-                   "--set", f"ga.max_generations={args.generations}",
-                   "--set", "ga.stop_share=1.0", "--set", "cache.scope=none"]
+            cmd = [
+                str(BIN / "distga"),
+                "run",
+                str(JOB),
+                "--out",
+                str(out),
+                "--overwrite",
+                "--quiet",
+                "--seed",
+                str(seed),
+                "--set",
+                f"islands.count={k}",
+                "--set",
+                f"ga.population={args.population // k}",
+                "--set",
+                f"ga.max_generations={args.generations}",
+                "--set",
+                "ga.stop_share=1.0",
+                "--set",
+                "cache.scope=none",
+            ]
             if args.ranks > 1:
                 cmd = [str(BIN / "mpiexec"), "-n", str(args.ranks)] + cmd
             subprocess.run(cmd, check=True)
@@ -50,11 +68,14 @@ def main(argv=None) -> int:
                 b = r.best()
                 fs.append(b["objective"])
                 feas.append(b["feasible"])
-                analyses.append(sum(int(r.dataset(i, "new_analyses").sum())
-                                    for i in range(r.n_islands)))
+                analyses.append(
+                    sum(int(r.dataset(i, "new_analyses").sum()) for i in range(r.n_islands))
+                )
         f = np.array(fs)
-        lines.append(f"| {k} x {args.population // k} | {np.median(f):.4f} | {f.min():.4f} | "
-                     f"{f.max():.4f} | {np.mean(feas):.0%} | {int(np.median(analyses))} |")
+        lines.append(
+            f"| {k} x {args.population // k} | {np.median(f):.4f} | {f.min():.4f} | "
+            f"{f.max():.4f} | {np.mean(feas):.0%} | {int(np.median(analyses))} |"
+        )
     text = "\n".join(lines)
     (args.out_dir / "islands_study.md").write_text(text + "\n")
     print(text)

@@ -4,8 +4,18 @@ import ast
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "distga"
-STDLIB_OK = {"__future__", "math", "dataclasses", "typing", "collections", "json", "time",
-             "os", "sys", "pathlib"}
+STDLIB_OK = {
+    "__future__",
+    "math",
+    "dataclasses",
+    "typing",
+    "collections",
+    "json",
+    "time",
+    "os",
+    "sys",
+    "pathlib",
+}
 
 
 def _imports(path: Path) -> set[str]:
@@ -35,14 +45,16 @@ def test_model_imports_only_numpy_numba_and_itself():
         for name in _imports(f):
             top = name.split(".")[0]
             assert top in {"numpy", "numba", "llvmlite"} | STDLIB_OK or name.startswith(
-                "distga.model"), (f.name, name)
+                "distga.model"
+            ), (f.name, name)
 
 
 def test_ga_knows_nothing_of_mpi_hdf5_or_the_model():
     for f in _files("ga") + _files("islands/migration.py"):
         for name in _imports(f):
-            assert not name.startswith(("mpi4py", "h5py", "numba", "distga.model",
-                                        "distga.parallel", "distga.runlog")), (f.name, name)
+            assert not name.startswith(
+                ("mpi4py", "h5py", "numba", "distga.model", "distga.parallel", "distga.runlog")
+            ), (f.name, name)
 
 
 def test_only_parallel_imports_mpi4py_and_only_runlog_imports_h5py():

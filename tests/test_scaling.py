@@ -42,19 +42,49 @@ def test_master_worker_model_limits():
 @pytest.mark.mpi
 def test_scaling_runner_and_plots(tmp_path):
     out = tmp_path / "sc"
-    r = subprocess.run([sys.executable, str(REPO / "analysis" / "scaling_run.py"), "--job",
-                        str(REPO / "jobs" / "scaling-cost.toml"), "--ranks", "1", "2",
-                        "--out-dir", str(out), "--set", "problem.repeat=1",
-                        "--set", "ga.max_generations=3", "--set", "ga.population=32"],
-                       capture_output=True, text=True, timeout=300, cwd=REPO)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "analysis" / "scaling_run.py"),
+            "--job",
+            str(REPO / "jobs" / "scaling-cost.toml"),
+            "--ranks",
+            "1",
+            "2",
+            "--out-dir",
+            str(out),
+            "--set",
+            "problem.repeat=1",
+            "--set",
+            "ga.max_generations=3",
+            "--set",
+            "ga.population=32",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
     assert r.returncode == 0, r.stderr
     rows = json.loads((out / "strong-summary.json").read_text())
     assert [x["ranks"] for x in rows] == [1, 2]
     assert all(x["analyses"] == 3 * 32 for x in rows)  # no cache: a fixed workload
-    r = subprocess.run([sys.executable, str(REPO / "analysis" / "scaling.py"),
-                        str(out / "strong-n1.h5"), str(out / "strong-n2.h5"), "--out", str(out),
-                        "--msg-seconds", "2e-5"],
-                       capture_output=True, text=True, timeout=300, cwd=REPO)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "analysis" / "scaling.py"),
+            str(out / "strong-n1.h5"),
+            str(out / "strong-n2.h5"),
+            "--out",
+            str(out),
+            "--msg-seconds",
+            "2e-5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
     assert r.returncode == 0, r.stderr
     assert (out / "scaling.png").stat().st_size > 10_000
     md = (out / "scaling.md").read_text()

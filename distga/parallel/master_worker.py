@@ -12,8 +12,9 @@ Load balance: *dynamic hand-out* by default, with guided chunk sizes (about
 the remaining designs over twice the ranks, in whole multiples of the
 kernel's lane count: large chunks first for few messages, small ones last for
 an even finish). Each worker holds ``PREFETCH`` chunks, so it never waits for
-the master while the master analyses; it gets a new one whenever a result
-comes back, and the master analyses small chunks itself whenever no result is
+the master while the master analyses, and is topped up whenever a result comes
+back (to one chunk only near the end, so no worker is left holding a backlog);
+the master analyses one lane-block at a time itself whenever no result is
 waiting (``master_share > 0``). Chunks go to whoever is free, so a slow or
 oversubscribed rank simply takes fewer. ``chunking = "static"`` gives
 each rank one balanced slice instead (the master ``master_share`` of a
@@ -218,9 +219,14 @@ class MasterWorkerEvaluator:
                         send(w, take())
         dropping = False
         while next_row < n or mine or any(outstanding.values()):
-            if self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status):
+            # twice: one probe can merely make MPI progress a message that the next sees
+            if self.comm.Iprobe(
+                source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status
+            ) or self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status):
                 src = receive()
-                if next_row < n and not dropping:
+                # top the worker up; near the end one chunk each, for an even finish
+                depth = PREFETCH if n - next_row > 2 * LANES * self.n_ranks else 1
+                while next_row < n and not dropping and len(outstanding[src]) < depth:
                     send(src, take())
                 continue
             if not dropping and self.stop_requested():
@@ -230,7 +236,7 @@ class MasterWorkerEvaluator:
             if mine:
                 local(mine.popleft())
             elif next_row < n and (self.master_share > 0 or self.n_ranks == 1):
-                local(take(cap=2 * LANES))
+                local(take(cap=LANES))
             elif any(outstanding.values()):
                 _poll(self.comm, MPI.ANY_SOURCE, MPI.ANY_TAG, status)
         if dropping:
