@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+from mpi_util import REPO
 
 from distga.perfmodel import (
     Figures,
@@ -15,7 +16,6 @@ from distga.perfmodel import (
     generation_time,
     master_bound_ranks,
 )
-from mpi_util import REPO
 
 
 def test_amdahl_fit_recovers_the_serial_fraction():
