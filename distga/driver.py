@@ -174,37 +174,11 @@ class Runner:
         self, writer, gen: Generation, rng, seconds: float, timing, master_overhead: float
     ) -> None:
         """Queue generation ``gen`` for the run log (written on the writer's thread)."""
-        e = gen.evaluation
         row = gen.generation - 1
-        data = {
-            "genomes": gen.genomes,
-            "designs": gen.designs,
-            "fitness": gen.fitness,
-            "objective": e.objective,
-            "diverged": e.diverged,
-            "constraints": e.constraints,
-            "peaks": e.peaks,
-            "new_analyses": self.cached.last_new,
-            "cache_hits": self.cached.last_hits,
-            "best_index": gen.best_index,
-            "best_share": gen.best_share,
-            "wall_time": seconds,
-            "rng_state": _rng_json(rng),
-        }
-        b = best_candidate(gen)
-        improved = None
-        if self.best is None or _better(gen, b, self.best):
-            self.best = improved = {
-                "design": gen.designs[b].copy(),
-                "genome": gen.genomes[b].copy(),
-                "objective": float(e.objective[b]),
-                "fitness": float(gen.fitness[b]),
-                "constraints": e.constraints[b].copy(),
-                "peaks": e.peaks[b].copy(),
-                "generation": gen.generation,
-                "population": 0,
-                "feasible": bool(e.feasible[b]),
-            }
+        data = generation_row(gen, self.cached, seconds, rng)
+        improved = improved_best(gen, self.best, island=0)
+        if improved is not None:
+            self.best = improved
 
         def write(w: RunWriter) -> None:
             w.append_population(0, row, data)
@@ -383,6 +357,45 @@ def _evaluation(data: dict, i: int) -> Evaluation:
     return Evaluation(
         data["objective"][i], data["constraints"][i], data["peaks"][i], data["diverged"][i]
     )
+
+
+def generation_row(gen: Generation, cached: CachedEvaluation, seconds: float, rng) -> dict:
+    """One generation's row of the run log's per-population datasets."""
+    e = gen.evaluation
+    return {
+        "genomes": gen.genomes,
+        "designs": gen.designs,
+        "fitness": gen.fitness,
+        "objective": e.objective,
+        "diverged": e.diverged,
+        "constraints": e.constraints,
+        "peaks": e.peaks,
+        "new_analyses": cached.last_new,
+        "cache_hits": cached.last_hits,
+        "best_index": gen.best_index,
+        "best_share": gen.best_share,
+        "wall_time": seconds,
+        "rng_state": _rng_json(rng),
+    }
+
+
+def improved_best(gen: Generation, best: dict | None, island: int) -> dict | None:
+    """The ``best`` record of ``gen``'s best design if it beats ``best``, else None."""
+    b = best_candidate(gen)
+    if best is not None and not _better(gen, b, best):
+        return None
+    e = gen.evaluation
+    return {
+        "design": gen.designs[b].copy(),
+        "genome": gen.genomes[b].copy(),
+        "objective": float(e.objective[b]),
+        "fitness": float(gen.fitness[b]),
+        "constraints": e.constraints[b].copy(),
+        "peaks": e.peaks[b].copy(),
+        "generation": gen.generation,
+        "population": island,
+        "feasible": bool(e.feasible[b]),
+    }
 
 
 def best_candidate(gen: Generation) -> int:

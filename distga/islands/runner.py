@@ -33,11 +33,10 @@ from ..cache import CachedEvaluation, FitnessCache
 from ..config import Job
 from ..driver import (
     RunResult,
-    _better,
     _progress_line,
-    _rng_json,
     _status_of,
-    best_candidate,
+    generation_row,
+    improved_best,
     summary_lines,
     versions,
 )
@@ -139,40 +138,13 @@ class IslandRunner:
         )
 
     def _record(self, writer, i, gen: Generation, rng, seconds):
-        e = gen.evaluation
         writer.append_population(
-            i,
-            gen.generation - 1,
-            {
-                "genomes": gen.genomes,
-                "designs": gen.designs,
-                "fitness": gen.fitness,
-                "objective": e.objective,
-                "diverged": e.diverged,
-                "constraints": e.constraints,
-                "peaks": e.peaks,
-                "new_analyses": self.cached[i].last_new,
-                "cache_hits": self.cached[i].last_hits,
-                "best_index": gen.best_index,
-                "best_share": gen.best_share,
-                "wall_time": seconds,
-                "rng_state": _rng_json(rng),
-            },
+            i, gen.generation - 1, generation_row(gen, self.cached[i], seconds, rng)
         )
-        b = best_candidate(gen)
-        if self.best is None or _better(gen, b, self.best):
-            self.best = {
-                "design": gen.designs[b].copy(),
-                "genome": gen.genomes[b].copy(),
-                "objective": float(e.objective[b]),
-                "fitness": float(gen.fitness[b]),
-                "constraints": e.constraints[b].copy(),
-                "peaks": e.peaks[b].copy(),
-                "generation": gen.generation,
-                "population": i,
-                "feasible": bool(e.feasible[b]),
-            }
-            writer.set_best(**self.best)
+        improved = improved_best(gen, self.best, island=i)
+        if improved is not None:
+            self.best = improved
+            writer.set_best(**improved)
 
     def run(self) -> RunResult:
         rngs, mig_rng = island_streams(self.job.seed, self.k)

@@ -15,7 +15,7 @@ from mpi4py import MPI
 
 from ..evaluators.serial import RankTiming
 from ..problems.base import Evaluation, Problem
-from .master_worker import MasterWorkerEvaluator, RemoteError, _poll, _unpack
+from .master_worker import MasterWorkerEvaluator, _poll, _unpack, raise_remote
 
 TAG_ITASK, TAG_ISTOP, TAG_IRESULT, TAG_IERROR = 21, 22, 23, 24
 
@@ -79,9 +79,7 @@ class MPIRouter:
         for island, leader in self._pending.items():
             _poll(self.world, leader, MPI.ANY_TAG, status)
             if status.Get_tag() == TAG_IERROR:
-                buf = np.empty(status.Get_count(MPI.BYTE), dtype=np.uint8)
-                self.world.Recv(buf, source=leader, tag=TAG_IERROR)
-                raise RemoteError(leader, buf.tobytes().decode(errors="replace"))
+                raise_remote(self.world, status, TAG_IERROR)
             buf = np.empty(status.Get_count(MPI.DOUBLE))
             self.world.Recv(buf, source=leader, tag=TAG_IRESULT)
             n, gs = int(buf[0]), int(buf[1])

@@ -76,6 +76,14 @@ def _poll(comm, source: int, tag: int, status, give_up: Callable[[], bool] | Non
     return True
 
 
+def raise_remote(comm, status, tag: int) -> None:
+    """Receive the error message ``status`` announces and raise it as ``RemoteError``."""
+    src = status.Get_source()
+    buf = np.empty(status.Get_count(MPI.BYTE), dtype=np.uint8)
+    comm.Recv(buf, source=src, tag=tag)
+    raise RemoteError(src, buf.tobytes().decode(errors="replace"))
+
+
 def _pack(ev: Evaluation) -> np.ndarray:
     return np.column_stack([ev.objective, ev.constraints, ev.peaks, ev.diverged.astype(float)])
 
@@ -190,9 +198,7 @@ class MasterWorkerEvaluator:
             t0 = time.perf_counter()
             src, tag = status.Get_source(), status.Get_tag()
             if tag == TAG_ERROR:
-                buf = np.empty(status.Get_count(MPI.BYTE), dtype=np.uint8)
-                self.comm.Recv(buf, source=src, tag=TAG_ERROR)
-                raise RemoteError(src, buf.tobytes().decode(errors="replace"))
+                raise_remote(self.comm, status, TAG_ERROR)
             buf = np.empty(status.Get_count(MPI.DOUBLE))
             self.comm.Recv(buf, source=src, tag=TAG_RESULT)
             s, c = int(buf[0]), int(buf[1])
