@@ -130,7 +130,9 @@ def main(argv=None) -> int:
     ax[2].bar(idx, big["busy"], label="busy (analysis)")
     ax[2].bar(idx, big["comm"], bottom=big["busy"], label="communication")
     ax[2].bar(idx, big["idle"], bottom=big["busy"] + big["comm"], label="idle")
-    ax[2].set(xlabel="rank", ylabel="seconds", title=f"{big['ranks']} ranks: time per rank")
+    ax[2].set(
+        xlabel="rank", ylabel="seconds", title=f"{big['ranks']} ranks: time per rank", xticks=idx
+    )
     ax[2].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(args.out / "scaling.png", dpi=100)

@@ -2,12 +2,14 @@
 
 Per generation, a single-population master/worker run on ``n`` ranks takes::
 
-    T(n) = t_master + max(work / n,  chunks * t_msg)          (the master is also a worker)
+    T(n) = t_master + max(work / n + tail(n),  chunks * t_msg)   (the master is also a worker)
 
 with ``work = N * t_a`` (``N`` analyses of ``t_a`` seconds), ``t_master`` the
 master's serial time outside analysis (GA, cache, log), ``chunks`` the number of
 task messages and ``t_msg`` one task/result round trip handled by the master.
-The first term is Amdahl's serial part; the ``max`` says the master can hand
+``tail(n) = chunk * t_a / 2`` for n > 1 is the average wait for the last chunk of a
+generation (work comes in chunks of ``chunk`` designs, so the ranks cannot all
+finish together). The first term is Amdahl's serial part; the ``max`` says the master can hand
 out at most ``1 / t_msg`` chunks a second, so beyond ``n* = work / (chunks
 t_msg)`` ranks the master's message handling, not the analyses, sets the pace.
 
@@ -42,8 +44,9 @@ class Figures:
 def generation_time(f: Figures, n: np.ndarray, islands: int = 1) -> np.ndarray:
     n = np.asarray(n, dtype=float)
     work = f.analyses * f.t_analysis * islands
+    tail = np.where(n > 1, 0.5 * f.chunk * f.t_analysis, 0.0)
     messages = f.chunks * f.t_msg  # each leader hands out its own island's chunks
-    return f.t_master * islands + np.maximum(work / n, messages)
+    return f.t_master * islands + np.maximum(work / n + tail, messages)
 
 
 def efficiency(f: Figures, n, islands: int = 1) -> np.ndarray:

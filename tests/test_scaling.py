@@ -34,9 +34,15 @@ def test_master_worker_model_limits():
     # past n* the master's message handling sets the pace: time stops falling
     nstar = master_bound_ranks(f)
     assert nstar == pytest.approx(0.1 / (13 * 2e-5))
-    assert generation_time(f, 10 * nstar) == pytest.approx(generation_time(f, 20 * nstar))
+    # many ranks: a generation cannot end before its last chunk (half a chunk on average)
+    assert generation_time(f, 1e9) == pytest.approx(1e-3 + 0.5 * 8 * 1e-3, rel=1e-6)
+    # messages dearer than analyses: the master's hand-out sets the pace
+    g = Figures(t_analysis=1e-6, t_master=0.0, t_msg=1e-4, analyses=100)
+    assert generation_time(g, 2) == generation_time(g, 64) == pytest.approx(13e-4)
     # islands multiply the work and the master time alike but split the messages
     assert master_bound_ranks(f, islands=4) == pytest.approx(4 * nstar)
+    # and the same per-generation tail is spread over k times the work
+    assert efficiency(f, 64, islands=4) > efficiency(f, 64)
 
 
 @pytest.mark.mpi
