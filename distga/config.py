@@ -87,6 +87,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
             float, 1.0, "in [0, 1]: the master's share of a worker's load", _between(0, 1)
         ),
         "chunking": Key(str, "dynamic", " or ".join(CHUNKING), CHUNKING),
+        "min_parallel_seconds": Key(
+            float,
+            0.003,
+            "seconds >= 0: smaller batches are analysed on rank 0 alone",
+            _between(0, math.inf, hi_open=True),
+        ),
     },
     "islands": {
         "count": Key(int, 1, "an integer >= 1", _between(1, 10**4)),

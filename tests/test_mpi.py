@@ -10,7 +10,16 @@ from mpi_util import REPO, run, run_python
 pytestmark = pytest.mark.mpi
 
 JOB = str(REPO / "jobs" / "paper-active.toml")
-SMALL = ["--set", "ga.population=40", "--set", "ga.max_generations=12", "--quiet"]
+# every batch spread over the ranks, however small (the default keeps tiny ones on rank 0)
+SMALL = [
+    "--set",
+    "ga.population=40",
+    "--set",
+    "ga.max_generations=12",
+    "--quiet",
+    "--set",
+    "parallel.min_parallel_seconds=0",
+]
 
 
 def _history(path):
@@ -125,6 +134,28 @@ def test_worker_killed_mid_run_ends_the_job(tmp_path):
     assert r.returncode != 0
     with h5py.File(out, "r", swmr=True) as f:
         assert f.attrs["generations"] >= 1
+
+
+def test_small_batches_stay_on_rank_0_and_change_nothing(tmp_path):
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    base = ["--set", "ga.population=40", "--set", "ga.max_generations=8", "--quiet"]
+    assert (
+        run(
+            ["run", JOB, "--out", str(a), *base, "--set", "parallel.min_parallel_seconds=10"], n=2
+        ).returncode
+        == 0
+    )
+    assert (
+        run(
+            ["run", JOB, "--out", str(b), *base, "--set", "parallel.min_parallel_seconds=0"], n=2
+        ).returncode
+        == 0
+    )
+    ha, hb = _history(a), _history(b)
+    assert (ha["rank_designs"][1:, 1] == 0).all()  # after the first, measured, generation
+    assert hb["rank_designs"][:, 1].sum() > 0
+    for k in ("genomes", "objective", "fitness", "best"):
+        assert np.array_equal(ha[k], hb[k])
 
 
 COLD_CACHE = """

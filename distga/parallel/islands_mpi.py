@@ -39,13 +39,22 @@ class MPIRouter:
     """Rank 0's router: island 0 on its own group, the others through their leaders."""
 
     def __init__(
-        self, problem: Problem, world, group, island_ranks, master_share=1.0, chunking="dynamic"
+        self,
+        problem: Problem,
+        world,
+        group,
+        island_ranks,
+        master_share=1.0,
+        chunking="dynamic",
+        min_parallel_seconds=0.003,
     ) -> None:
         self.world = world
         self.problem = problem
         self.island_ranks = island_ranks
         self.n_ranks = world.Get_size()
-        self.local = MasterWorkerEvaluator(problem, group, master_share, chunking)
+        self.local = MasterWorkerEvaluator(
+            problem, group, master_share, chunking, min_parallel_seconds=min_parallel_seconds
+        )
         self.library = self.local.library
         self._width = 1 + problem.n_constraints + problem.n_peaks + 1
         self._pending: dict[int, int] = {}
@@ -112,11 +121,15 @@ class MPIRouter:
             self.world.Send(np.array([float(exit_code)]), dest=ranks[0], tag=TAG_ISTOP)
 
 
-def lead_island(problem: Problem, world, group, master_share=1.0, chunking="dynamic") -> int:
+def lead_island(
+    problem: Problem, world, group, master_share=1.0, chunking="dynamic", min_parallel_seconds=0.003
+) -> int:
     """A non-zero island leader's loop: analyse rank 0's batches on this group."""
     import traceback
 
-    ev = MasterWorkerEvaluator(problem, group, master_share, chunking)
+    ev = MasterWorkerEvaluator(
+        problem, group, master_share, chunking, min_parallel_seconds=min_parallel_seconds
+    )
     ev.warm_up()
     status = MPI.Status()
     width = 1 + problem.n_constraints + problem.n_peaks + 1

@@ -114,7 +114,7 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
             "ok": True,
             "spec": job.problem_spec(),
             "islands": count,
-            "parallel": (par["master_share"], par["chunking"]),
+            "parallel": (par["master_share"], par["chunking"], par["min_parallel_seconds"]),
         }
     except usage_error as e:
         print(f"distga: error: {e}", file=sys.stderr, flush=True)
@@ -133,9 +133,11 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
             from .islands_mpi import MPIRouter, split_islands
 
             _, group, ranks = split_islands(comm, count)
-            evaluator = MPIRouter(problem, comm, group, ranks, par["master_share"], par["chunking"])
+            evaluator = MPIRouter(problem, comm, group, ranks, *setup["parallel"])
         else:
-            evaluator = MasterWorkerEvaluator(problem, comm, par["master_share"], par["chunking"])
+            evaluator = MasterWorkerEvaluator(
+                problem, comm, *setup["parallel"][:2], min_parallel_seconds=setup["parallel"][2]
+            )
         code = run_job(job, out, resume, args, evaluator)
     except BaseException:
         traceback.print_exc()

@@ -107,6 +107,7 @@ class MasterWorkerEvaluator:
         master_share: float = 1.0,
         chunking: str = "dynamic",
         stop_requested: Callable[[], bool] | None = None,
+        min_parallel_seconds: float = 0.003,
     ):
         self.problem = problem
         self.comm = comm
@@ -119,6 +120,10 @@ class MasterWorkerEvaluator:
         self._m, self._p = problem.n_constraints, problem.n_peaks
         self._width = 1 + self._m + self._p + 1
         self.sent = 0  # designs sent to workers, over the run
+        # a batch whose analyses would take less than this runs on the master alone:
+        # messages and waking the workers would cost more than they save
+        self.min_parallel_seconds = min_parallel_seconds
+        self._seconds_per_design: float | None = None
         self._closed = False
 
     def warm_up(self) -> float:
@@ -166,6 +171,11 @@ class MasterWorkerEvaluator:
         next_row = 0  # dynamic hand-out: designs [next_row, n) are not yet assigned
         static = self.chunking == "static" or self.n_ranks == 1
         mine: deque = deque()
+        spd = self._seconds_per_design
+        if self.n_ranks > 1 and spd is not None and n * spd < self.min_parallel_seconds:
+            static, self._local_only = True, True  # too small to be worth spreading
+        else:
+            self._local_only = False
 
         def take(cap: int | None = None) -> tuple[int, int]:
             nonlocal next_row
@@ -211,7 +221,11 @@ class MasterWorkerEvaluator:
             return src
 
         if static:
-            parts = self._static_chunks(n) if self.n_ranks > 1 else [(0, n)]
+            parts = (
+                self._static_chunks(n)
+                if self.n_ranks > 1 and not self._local_only
+                else [(0, n)] + [(n, 0)] * (self.n_ranks - 1)
+            )
             if parts[0][1]:
                 mine.append(parts[0])
             for w in range(1, self.n_ranks):
@@ -248,6 +262,8 @@ class MasterWorkerEvaluator:
         if dropping:
             raise Interrupted("stop requested during a generation")
         wall = time.perf_counter() - t_start
+        if counts[0]:
+            self._seconds_per_design = busy[0] / counts[0]
         t = RankTiming(busy, comm_s, np.maximum(wall - busy - comm_s, 0.0), counts)
         self.timing.add(t)
         return _unpack(rows, self._m, self._p)
