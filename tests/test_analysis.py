@@ -291,3 +291,52 @@ def test_study_resumes_an_interrupted_run(tmp_path):
     assert ": resume" in resumed.stdout
     with RunReader(out) as r:
         assert r.status == "max_generations" and r.generations == 10 > done
+
+
+def test_migrations_script_equals_the_log(tmp_path):
+    import csv as _csv
+
+    from distga.runlog import RunReader as _Reader
+
+    run_log = tmp_path / "isl.h5"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "distga",
+            "run",
+            str(REPO / "jobs" / "islands-ring.toml"),
+            "--out",
+            str(run_log),
+            "--quiet",
+            "--set",
+            "ga.population=16",
+            "--set",
+            "ga.max_generations=7",
+            "--set",
+            "islands.migration_interval=2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "mig"
+    r = subprocess.run(
+        [sys.executable, str(REPO / "analysis" / "migrations.py"), str(run_log), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert r.returncode == 0, r.stderr
+    assert (out / "migrations.png").stat().st_size > 5000
+    with open(out / "migrations.csv") as fh:
+        rows = list(_csv.DictReader(fh))
+    with _Reader(run_log) as rd:
+        mig = rd.migrations()
+    assert len(rows) == len(mig) > 0
+    for row, m in zip(rows, mig):
+        assert int(row["generation"]) == m["generation"] and int(row["source"]) == m["source"]
+        assert int(row["target"]) == m["target"] and float(row["objective"]) == m["objective"]

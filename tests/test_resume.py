@@ -180,3 +180,20 @@ def test_warm_cache_changes_only_the_number_of_analyses(tmp_path):
         for k in ("genomes", "objective", "fitness"):
             assert np.array_equal(pb[k], pc[k])
         assert pc["new_analyses"].sum() == 0 < pb["new_analyses"].sum()
+
+
+def test_second_ctrl_c_ends_at_once_and_the_file_stays_readable(tmp_path):
+    out = tmp_path / "cc.h5"
+    # a generation of several seconds in one chunk: the first Ctrl-C must wait for it
+    p = _spawn(["run", JOB, "--out", str(out), *SLOW, "--set", "problem.repeat=2000"])
+    _wait_generations(out, 1, p)
+    p.send_signal(signal.SIGINT)
+    time.sleep(1.3)  # past the 1 s in which a repeat counts as the same request
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    p.communicate(timeout=30)
+    assert time.monotonic() - t0 < 5
+    assert p.returncode == 128 + signal.SIGINT
+    with RunReader(out) as r:  # every committed generation is there
+        g = r.generations
+        assert g >= 1 and len(r.population()["genomes"]) == g
