@@ -34,6 +34,8 @@ def main(argv=None) -> int:
         f, feasible = best_track(pop)
         tracks.append(f)
         ax.semilogy(np.arange(1, len(f) + 1), f, label=f"island {i}")
+    for g in sorted({int(m["generation"]) for m in mig}):
+        ax.axvline(g, color="0.85", lw=0.8, zorder=0)
     for m in mig:
         g, s, t = int(m["generation"]), int(m["source"]), int(m["target"])
         ax.annotate(
