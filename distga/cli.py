@@ -229,6 +229,14 @@ def cmd_info(args) -> int:
     return code
 
 
+def _launcher_rank() -> int:
+    """This process's rank as the MPI launcher set it (0 when not launched by one)."""
+    for var in ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK"):
+        if var in os.environ:
+            return int(os.environ[var])
+    return 0
+
+
 def _writer_alive(path: Path) -> bool:
     """True if some process holds the HDF5 writer's lock on ``path``."""
     import fcntl
@@ -248,6 +256,8 @@ def _writer_alive(path: Path) -> bool:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in ("info", "bench") and _launcher_rank() != 0:
+        return 0  # under mpiexec, one copy is enough
     if args.command == "info":
         return cmd_info(args)
     if args.command == "bench":

@@ -178,3 +178,11 @@ def test_two_ranks_with_a_cold_numba_cache(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "COLD_OK" in r.stdout
     assert any((tmp_path / "nc").rglob("*.nbi"))  # the cache was written
+
+
+def test_info_under_mpiexec_prints_once(tmp_path):
+    out = tmp_path / "i.h5"
+    assert run(["run", JOB, "--out", str(out), *SMALL]).returncode == 0
+    r = run(["info", str(out)], n=2, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count("best f =") == 1
