@@ -20,13 +20,17 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .ga._kernels import genome_integers
 from .problems.base import Evaluation
 
 SCOPES = ("none", "generation", "run")
 
 
-def genome_keys(genomes: np.ndarray) -> list[bytes]:
-    """One hashable key per genome row (its packed bits)."""
+def genome_keys(genomes: np.ndarray) -> list:
+    """One hashable key per genome row: the genome as an integer (up to 64 sites),
+    else its packed bits."""
+    if genomes.shape[1] <= 64:
+        return genome_integers(np.ascontiguousarray(genomes, dtype=np.uint8)).tolist()
     packed = np.packbits(genomes, axis=1)
     return [row.tobytes() for row in packed]
 

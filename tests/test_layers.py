@@ -53,8 +53,13 @@ def test_ga_knows_nothing_of_mpi_hdf5_or_the_model():
     for f in _files("ga") + _files("islands/migration.py"):
         for name in _imports(f):
             assert not name.startswith(
-                ("mpi4py", "h5py", "numba", "distga.model", "distga.parallel", "distga.runlog")
+                ("mpi4py", "h5py", "distga.model", "distga.parallel", "distga.runlog")
             ), (f.name, name)
+            # compiled loops live in ga/_kernels.py, which imports numpy and numba only
+            if name.startswith("numba"):
+                assert f.name == "_kernels.py", f
+    for name in _imports(PKG / "ga" / "_kernels.py"):
+        assert name.split(".")[0] in {"numpy", "numba", "__future__"}, name
 
 
 def test_only_parallel_imports_mpi4py_and_only_runlog_imports_h5py():

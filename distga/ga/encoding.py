@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._kernels import decode_levels
+
 
 @dataclass(frozen=True)
 class Encoding:
@@ -33,8 +35,6 @@ class Encoding:
             )
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
-        weights = (1 << np.arange(self.bits - 1, -1, -1)).astype(np.int64)
-        object.__setattr__(self, "_weights", weights)
 
     @property
     def n_var(self) -> int:
@@ -55,10 +55,9 @@ class Encoding:
 
     def levels(self, genomes: np.ndarray) -> np.ndarray:
         """(n, n_var) int64 levels 0 .. 2**bits - 1 of ``genomes`` (n, L)."""
-        g = genomes.reshape(genomes.shape[0], self.n_var, self.bits).astype(np.int64)
-        if self.gray:
-            g = np.bitwise_xor.accumulate(g, axis=2)  # Gray -> binary, MSB first
-        return g @ self._weights
+        return decode_levels(
+            np.ascontiguousarray(genomes, dtype=np.uint8), self.n_var, self.bits, self.gray
+        )
 
     def genomes(self, levels: np.ndarray) -> np.ndarray:
         """Inverse of ``levels``: (n, L) uint8 genomes of integer levels (n, n_var)."""

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._kernels import share_of
 from .encoding import Encoding
 from .fitness import FitnessConfig, penalised_fitness
 from .operators import (
@@ -148,7 +149,7 @@ def assess(
         evaluation.objective, evaluation.constraints, evaluation.diverged, fitness_config
     )
     best = int(rank_order(fitness)[0])
-    share = float(np.all(genomes == genomes[best], axis=1).mean())
+    share = float(share_of(genomes, best))
     reason = stop_reason(
         generation,
         share,

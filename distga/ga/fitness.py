@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._kernels import penalised
+
 
 @dataclass(frozen=True)
 class FitnessConfig:
@@ -22,9 +24,11 @@ def penalised_fitness(
 ) -> np.ndarray:
     """Fitness to maximise; ``-inf`` for diverged or non-finite analyses (ranked last)."""
     config = config or FitnessConfig()
-    penalty = np.maximum(constraints, 0.0).sum(axis=1)
-    with np.errstate(invalid="ignore", over="ignore"):
-        y = config.fmax - config.alpha * objective - config.eta * penalty
-    bad = diverged | ~np.isfinite(y)
-    y[bad] = -np.inf
-    return y
+    return penalised(
+        np.ascontiguousarray(objective, dtype=np.float64),
+        np.ascontiguousarray(constraints, dtype=np.float64),
+        np.ascontiguousarray(diverged, dtype=np.bool_),
+        float(config.fmax),
+        float(config.alpha),
+        float(config.eta),
+    )

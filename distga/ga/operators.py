@@ -6,7 +6,11 @@ same generator state gives the same result.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
+
+from ._kernels import apply_crossover, apply_mutation
 
 
 def rank_order(fitness: np.ndarray) -> np.ndarray:
@@ -38,10 +42,17 @@ def rank_selection(
     comes out in spin order, which is random.
     """
     order = rank_order(fitness)
-    cum = np.cumsum(linear_rank_probabilities(len(fitness), pressure))
+    cum = _cumulative_rank_probabilities(len(fitness), pressure)
     spins = rng.random(n_select) * cum[-1]
     ranks = np.minimum(np.searchsorted(cum, spins, side="right"), len(fitness) - 1)
     return order[ranks]
+
+
+@lru_cache(maxsize=64)
+def _cumulative_rank_probabilities(n: int, pressure: float) -> np.ndarray:
+    cum = np.cumsum(linear_rank_probabilities(n, pressure))
+    cum.flags.writeable = False
+    return cum
 
 
 def tournament_selection(
@@ -66,18 +77,12 @@ def one_point_crossover(
     otherwise the pair is copied. An odd last row has no partner and is copied.
     """
     n, length = parents.shape
-    children = parents.copy()
     n_pairs = n // 2
     cross = rng.random(n_pairs) < probability
     cuts = rng.integers(1, length, size=n_pairs) if length > 1 else np.zeros(n_pairs, int)
-    swap = (np.arange(length) >= cuts[:, None]) & cross[:, None]  # (pairs, L)
-    a, b = parents[0 : 2 * n_pairs : 2], parents[1 : 2 * n_pairs : 2]
-    children[0 : 2 * n_pairs : 2] = np.where(swap, b, a)
-    children[1 : 2 * n_pairs : 2] = np.where(swap, a, b)
-    return children
+    return apply_crossover(parents, cross, cuts.astype(np.int64))
 
 
 def bit_flip_mutation(genomes: np.ndarray, rng: np.random.Generator, rate: float) -> np.ndarray:
     """Flip each site independently with probability ``rate``."""
-    flips = rng.random(genomes.shape) < rate
-    return genomes ^ flips.astype(np.uint8)
+    return apply_mutation(genomes, rng.random(genomes.shape), rate)
