@@ -74,6 +74,39 @@ def measure(batches=(1, 64, 1024), min_seconds: float = 1.0, starts: bool = True
     return out
 
 
+def run_overhead(job_path: str, runs: int = 5) -> dict:
+    """The paper job's generation loop against its analyses: the non-analysis share.
+
+    Runs the job ``runs`` times in this process (serial, warm) and takes the median run.
+    """
+    from .config import load_job
+    from .driver import Runner
+    from .evaluators import SerialEvaluator
+    from .problems import make_problem
+    from .runlog import RunReader
+
+    job = load_job(job_path)
+    ev = SerialEvaluator(make_problem(job.problem_spec()))
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for i in range(runs + 1):
+            path = os.path.join(d, f"r{i}.h5")
+            r = Runner(job, ev, path, quiet=True).run()
+            with RunReader(path) as log:
+                busy = float(log.timing()["rank_busy"].sum())
+            if i:  # the first run warms caches up
+                rows.append((r.seconds, busy, r.generations))
+    rows.sort()
+    loop, busy, gens = rows[len(rows) // 2]
+    return {
+        "loop": loop,
+        "analysis": busy,
+        "generations": gens,
+        "share": 1.0 - busy / loop,
+        "per_generation": (loop - busy) / gens,
+    }
+
+
 def run_bench(batches, min_seconds: float) -> int:
     r = measure(tuple(batches), min_seconds)
     print(f"plain reference RK4: {r['reference']:10.0f} analyses/s/core")
@@ -86,4 +119,12 @@ def run_bench(batches, min_seconds: float) -> int:
         f"process start to first result: cold {r['cold_start']:.2f} s (empty numba cache), "
         f"warm {r['warm_start']:.2f} s"
     )
+    job = os.path.join(os.path.dirname(os.path.dirname(__file__)), "jobs", "paper-active.toml")
+    if os.path.exists(job):  # a source checkout: the GA, cache and log overhead too
+        o = run_overhead(job)
+        print(
+            f"paper job, serial: generation loop {o['loop']:.3f} s, analyses "
+            f"{o['analysis']:.3f} s, everything else {100 * o['share']:.0f} % "
+            f"({1e6 * o['per_generation']:.0f} us a generation)"
+        )
     return 0
