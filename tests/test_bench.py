@@ -1,7 +1,8 @@
 """The benchmark functions run and return sane figures (timings are printed, not judged)."""
 
-from distga.bench import measure, run_overhead
 from mpi_util import REPO
+
+from distga.bench import measure, run_overhead
 
 
 def test_kernel_benchmark_figures():
