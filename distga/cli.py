@@ -114,25 +114,16 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
     return job
 
 
-def _no_island_resume(job) -> None:
-    if job.section("islands")["count"] > 1:
-        raise UsageError("--resume: island runs cannot be resumed yet (islands.count > 1)")
-
-
 def prepare_run(args) -> tuple:
     """Validate everything a run needs; returns (job, out, resume). Raises UsageError."""
     if args.command == "resume":
         out = Path(args.run)
         _check_out(out, True, False)
-        job = _resume_job(out, None, [], None)
-        _no_island_resume(job)
-        return job, out, True
+        return _resume_job(out, None, [], None), out, True
     out = Path(args.out)
     _check_out(out, args.resume, args.overwrite)
     if args.resume:
-        job = _resume_job(out, args.job, args.overrides, args.seed)
-        _no_island_resume(job)
-        return job, out, True
+        return _resume_job(out, args.job, args.overrides, args.seed), out, True
     try:
         job = load_job(args.job, args.overrides, args.seed)
     except JobError as e:
@@ -312,7 +303,7 @@ def run_job(job, out: Path, resume: bool, args, evaluator) -> int:
     else:
         runner = Runner(job, evaluator, out, warm_logs=getattr(args, "warm_cache", []), **common)
     try:
-        result = runner.run() if islands else runner.run(resume=resume)
+        result = runner.run(resume=resume)
     except KeyboardInterrupt:
         print("distga: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

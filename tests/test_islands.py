@@ -164,3 +164,58 @@ def test_island_stop_rules_are_recorded(tmp_path):
 
         stops = json.loads(f.attrs["island_stops"])
         assert any(s is not None for s in stops)
+
+
+def test_island_run_interrupted_and_resumed_is_the_uninterrupted_run(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from distga.runlog import RunReader
+
+    slow = [
+        "--quiet",
+        "--set",
+        "problem.repeat=300",
+        "--set",
+        "ga.max_generations=20",
+        "--set",
+        "islands.migration_interval=3",
+        "--seed",
+        "2",
+    ]
+    ref, cut = tmp_path / "ref.h5", tmp_path / "cut.h5"
+    assert main(["run", JOB, "--out", str(ref), *slow]) == 0
+    p = subprocess.Popen(
+        [sys.executable, "-m", "distga", "run", JOB, "--out", str(cut), *slow],
+        cwd=REPO,
+        env=dict(os.environ),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120:
+        if cut.exists():
+            try:
+                with RunReader(cut) as r:
+                    if r.generations >= 4:
+                        break
+            except Exception:
+                pass
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    p.communicate(timeout=60)
+    assert p.returncode == 75
+    with RunReader(cut) as r:
+        assert r.status == "interrupted" and 4 <= r.generations < 20
+    assert main(["resume", str(cut), "--quiet"]) == 0
+    with RunReader(ref) as a, RunReader(cut) as b:
+        assert a.generations == b.generations and a.status == b.status
+        for i in range(2):
+            pa, pb = a.population(i), b.population(i)
+            for k in ("genomes", "fitness", "objective", "best_index"):
+                assert np.array_equal(pa[k], pb[k]), (i, k)
+        assert np.array_equal(a.migrations(), b.migrations())
+        assert np.array_equal(a.best()["design"], b.best()["design"])

@@ -29,11 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import CachedEvaluation, FitnessCache
+from ..cache import CachedEvaluation, FitnessCache, genome_keys
 from ..config import Job
 from ..driver import (
     RunResult,
+    _evaluation,
     _progress_line,
+    _rng_json,
     _status_of,
     generation_row,
     improved_best,
@@ -42,7 +44,7 @@ from ..driver import (
 )
 from ..ga import Encoding, Generation, assess, breed
 from ..problems import make_problem
-from ..runlog import RunWriter
+from ..runlog import RunReader, RunWriter, repair
 from .migration import migrate, topology_edges
 
 
@@ -146,10 +148,69 @@ class IslandRunner:
             self.best = improved
             writer.set_best(**improved)
 
-    def run(self) -> RunResult:
+    def _restore(self, reader, rngs, mig_rng) -> tuple[list[Generation], list]:
+        """Islands, caches, streams, stop flags and best design after the last logged generation."""
+        g = reader.generations
+        scope = self.caches[0].scope
+        gens = []
+        for i in range(self.k):
+            data = reader.population(i)
+            first = 0 if scope == "run" else g - 1
+            if scope != "none":
+                for row in range(first, g):
+                    self.caches[i].add_generation(data["genomes"][row], _evaluation(data, row))
+                    if scope == "generation":
+                        self.caches[i].end_generation(genome_keys(data["genomes"][row]))
+            self.cached[i].total_new = int(data["new_analyses"].sum())
+            gens.append(
+                assess(
+                    g,
+                    data["genomes"][g - 1],
+                    self.encoding,
+                    _evaluation(data, g - 1),
+                    self.config,
+                    self.fitness_config,
+                )
+            )
+            rngs[i].bit_generator.state = reader.rng_state(i, g)
+        mig_rng.bit_generator.state = reader.migration_rng_state(g)
+        done = [tuple(d) if d else None for d in json.loads(reader.attrs["island_stops"])]
+        self.best = {k: v for k, v in reader.best().items()}
+        return gens, done
+
+    def run(self, resume: bool = False) -> RunResult:
         rngs, mig_rng = island_streams(self.job.seed, self.k)
         compile_seconds = self.router.warm_up()
-        writer = self._writer(compile_seconds)
+        gens: list[Generation] | None = None
+        done = [None] * self.k  # generation at which each island met its stop rule
+        g = 0
+        if resume:
+            with RunReader(self.out) as reader:
+                fresh = reader.generations == 0
+            if fresh:  # killed before its first generation: start it again
+                resume, self.overwrite = False, True
+        if resume:
+            with RunReader(self.out) as reader:
+                status = reader.status
+                gens, done = self._restore(reader, rngs, mig_rng)
+                g = reader.generations
+            if status not in ("running", "interrupted", "failed"):
+                self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
+                return RunResult(
+                    status,
+                    reader.attrs.get("stop_reason", ""),
+                    g,
+                    self.best,
+                    sum(c.total_new for c in self.cached),
+                    0.0,
+                    self.out,
+                    self.problem.names,
+                )
+            repair(self.out)
+            writer = RunWriter.reopen(self.out)
+            writer.set_status("running")
+        else:
+            writer = self._writer(compile_seconds)
         if not self.quiet:
             self.print(
                 f"compile/load {compile_seconds:.2f} s; {self.k} islands on "
@@ -158,9 +219,6 @@ class IslandRunner:
             )
         status, reason = "failed", ""
         t_run = time.perf_counter()
-        done = [None] * self.k  # generation at which each island met its stop rule
-        gens: list[Generation] | None = None
-        g = 0
         try:
             while True:
                 t0 = time.perf_counter()
@@ -198,9 +256,14 @@ class IslandRunner:
                         self.config,
                         self.fitness_config,
                     )
+                if records:  # migrants are known designs: every island's table keeps them
+                    for c, x in zip(self.cached, gens):
+                        c.cache.add_generation(x.genomes, x.evaluation)
+                        c.cache.end_generation(genome_keys(x.genomes))
                 seconds = time.perf_counter() - t0
                 for i, x in enumerate(gens):
                     self._record(writer, i, x, rngs[i], seconds)
+                writer.append_migration_rng(g - 1, _rng_json(mig_rng))
                 writer.append_migrations([(g, s, t, obj, gm) for s, t, gm, obj in records])
                 writer.append_timing(g - 1, self.router.take_timing(), 0.0)
                 writer.set_attr("island_stops", json.dumps(done))

@@ -214,6 +214,14 @@ class RunWriter:
             ("feasible", np.bool_),
         ):
             b.create_dataset(name, data=np.zeros((), dtype))
+        if n_islands > 1:  # the migrations' own random stream, for resuming island runs
+            f.create_dataset(
+                "migration_rng_state",
+                shape=(0,),
+                maxshape=(None,),
+                chunks=(64,),
+                dtype=f"S{RNG_BYTES}",
+            )
         mig = np.dtype(
             [
                 ("generation", np.int64),
@@ -236,6 +244,8 @@ class RunWriter:
         self.migrations = f["migrations"]
         self._pop_rows = [{name: _Rows(g[name]) for name in _PER_GENERATION} for g in self.pops]
         self._timing_rows = {name: _Rows(ds) for name, ds in self.timing.items()}
+        if "migration_rng_state" in f:
+            self._timing_rows["migration_rng_state"] = _Rows(f["migration_rng_state"])
         self._best = {name: ds for name, ds in self.best.items()}
         self._marker = None  # opened after the switch to SWMR, which refuses open attributes
 
@@ -252,6 +262,9 @@ class RunWriter:
         t["rank_idle"].put(row, timing.idle)
         t["rank_designs"].put(row, timing.designs)
         t["master_overhead"].put(row, master_overhead)
+
+    def append_migration_rng(self, row: int, state: bytes) -> None:
+        self._timing_rows["migration_rng_state"].put(row, state)
 
     def append_migrations(self, records: list[tuple]) -> None:
         """Append migrations ``(generation, source, target, objective, genome)``."""
@@ -444,6 +457,11 @@ class RunReader:
         m = self.f["migrations"][()]
         return m[m["generation"] <= self.generations]
 
+    def migration_rng_state(self, generation: int) -> dict:
+        """The migrations' RNG state right after ``generation`` (island runs)."""
+        raw = self.f["migration_rng_state"][generation - 1]
+        return json.loads(raw.rstrip(b"\0").decode())
+
     def rng_state(self, island: int, generation: int) -> dict:
         """The RNG state right after ``generation`` (1-based) of ``island``."""
         raw = self.f[f"populations/{island}/rng_state"][generation - 1]
@@ -472,13 +490,16 @@ def repair(path: str | os.PathLike) -> int:
         with h5py.File(tmp, "w", libver="latest") as out:
             for k, v in r.f.attrs.items():
                 out.attrs[k] = v
-            for name in ("populations", "timing", "best", "migrations"):
-                r.f.copy(r.f[name], out, name=name)
+            for name in ("populations", "timing", "best", "migrations", "migration_rng_state"):
+                if name in r.f:
+                    r.f.copy(r.f[name], out, name=name)
             for i in range(r.n_islands):
                 for ds in out[f"populations/{i}"].values():
                     ds.resize(n, axis=0)
             for ds in out["timing"].values():
                 ds.resize(n, axis=0)
+            if "migration_rng_state" in out:
+                out["migration_rng_state"].resize(n, axis=0)
             m = out["migrations"]
             m.resize(int((m[()]["generation"] <= n).sum()), axis=0)
     os.replace(tmp, path)
