@@ -75,14 +75,17 @@ class FitnessCache:
         self._size += len(keys)
 
     def add_generation(self, genomes: np.ndarray, evaluation: Evaluation) -> None:
-        """Remember a recorded generation's designs not yet known (resume, warm start)."""
+        """Remember a recorded generation's designs not yet known (resume, warm start,
+        migrants); with scope ``generation`` the table then holds exactly this generation."""
+        keys = genome_keys(genomes)
         first: dict[bytes, int] = {}
-        for i, k in enumerate(genome_keys(genomes)):
+        for i, k in enumerate(keys):
             if k not in self._index and k not in first:
                 first[k] = i
         if first:
             rows = np.fromiter(first.values(), dtype=np.int64, count=len(first))
             self.add(list(first), evaluation.take(rows))
+        self.end_generation(keys)
 
     def get(self, keys: list[bytes]) -> Evaluation:
         """Evaluations of ``keys``, all of which must be present."""

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cache import CachedEvaluation, FitnessCache, genome_keys
+from .cache import CachedEvaluation, FitnessCache
 from .config import Job, job_from_text
 from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
@@ -191,40 +191,21 @@ class Runner:
 
     # -- resume ------------------------------------------------------------
     def _restore(self, reader: RunReader, rng: np.random.Generator) -> Generation:
-        g = reader.generations
-        if g < 1:
+        if reader.generations < 1:
             raise ValueError(f"{reader.path}: no complete generation to resume from")
-        data = reader.population(0)
-        scope = self.cache.scope
-        first = 0 if scope == "run" else g - 1
-        if scope != "none":
-            for i in range(first, g):
-                self.cache.add_generation(data["genomes"][i], _evaluation(data, i))
-                if scope == "generation":
-                    self.cache.end_generation(genome_keys(data["genomes"][i]))
-        self.cached.total_new = int(data["new_analyses"].sum())
-        last = g - 1
-        gen = assess(
-            g,
-            data["genomes"][last],
-            self.encoding,
-            _evaluation(data, last),
-            self.config,
-            self.fitness_config,
+        gen = restore_population(
+            reader, 0, self.cached, self.encoding, self.config, self.fitness_config, rng
         )
-        rng.bit_generator.state = reader.rng_state(0, g)
         best = reader.best()
         self.best = {
             k: (np.asarray(v) if isinstance(v, np.ndarray) else v) for k, v in best.items()
         }
-        self.elapsed_before = float(data["wall_time"].sum())
         return gen
 
     # -- the loop ----------------------------------------------------------
     def run(self, resume: bool = False) -> RunResult:
         rng = np.random.default_rng(self.job.seed)
         self.best = None
-        self.elapsed_before = 0.0
         last = None
         compile_seconds = self.evaluator.warm_up()
         if resume:
@@ -350,6 +331,31 @@ class Runner:
                     d = r.population(isl)
                     for i in range(r.generations):
                         self.cache.add_generation(d["genomes"][i], _evaluation(d, i))
+
+
+def restore_population(
+    reader: RunReader,
+    island: int,
+    cached: CachedEvaluation,
+    encoding: Encoding,
+    config,
+    fitness_config,
+    rng,
+) -> Generation:
+    """One population's state after the last logged generation: its cache rebuilt from the
+    log (every generation for scope ``run``, the last for ``generation``), its analysis
+    count, its RNG stream, and the last generation assessed again."""
+    g = reader.generations
+    data = reader.population(island)
+    scope = cached.cache.scope
+    if scope != "none":
+        for row in range(0 if scope == "run" else g - 1, g):
+            cached.cache.add_generation(data["genomes"][row], _evaluation(data, row))
+    cached.total_new = int(data["new_analyses"].sum())
+    rng.bit_generator.state = reader.rng_state(island, g)
+    return assess(
+        g, data["genomes"][g - 1], encoding, _evaluation(data, g - 1), config, fitness_config
+    )
 
 
 def _evaluation(data: dict, i: int) -> Evaluation:

@@ -29,16 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import CachedEvaluation, FitnessCache, genome_keys
+from ..cache import CachedEvaluation, FitnessCache
 from ..config import Job
 from ..driver import (
     RunResult,
-    _evaluation,
     _progress_line,
     _rng_json,
     _status_of,
     generation_row,
     improved_best,
+    restore_population,
     summary_lines,
     versions,
 )
@@ -151,28 +151,12 @@ class IslandRunner:
     def _restore(self, reader, rngs, mig_rng) -> tuple[list[Generation], list]:
         """Islands, caches, streams, stop flags and best design after the last logged generation."""
         g = reader.generations
-        scope = self.caches[0].scope
-        gens = []
-        for i in range(self.k):
-            data = reader.population(i)
-            first = 0 if scope == "run" else g - 1
-            if scope != "none":
-                for row in range(first, g):
-                    self.caches[i].add_generation(data["genomes"][row], _evaluation(data, row))
-                    if scope == "generation":
-                        self.caches[i].end_generation(genome_keys(data["genomes"][row]))
-            self.cached[i].total_new = int(data["new_analyses"].sum())
-            gens.append(
-                assess(
-                    g,
-                    data["genomes"][g - 1],
-                    self.encoding,
-                    _evaluation(data, g - 1),
-                    self.config,
-                    self.fitness_config,
-                )
+        gens = [
+            restore_population(
+                reader, i, self.cached[i], self.encoding, self.config, self.fitness_config, rngs[i]
             )
-            rngs[i].bit_generator.state = reader.rng_state(i, g)
+            for i in range(self.k)
+        ]
         mig_rng.bit_generator.state = reader.migration_rng_state(g)
         done = [tuple(d) if d else None for d in json.loads(reader.attrs["island_stops"])]
         self.best = {k: v for k, v in reader.best().items()}
@@ -259,7 +243,6 @@ class IslandRunner:
                 if records:  # migrants are known designs: every island's table keeps them
                     for c, x in zip(self.cached, gens):
                         c.cache.add_generation(x.genomes, x.evaluation)
-                        c.cache.end_generation(genome_keys(x.genomes))
                 seconds = time.perf_counter() - t0
                 for i, x in enumerate(gens):
                     self._record(writer, i, x, rngs[i], seconds)
