@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from . import _cache_kernels as K
 from .ga._kernels import genome_integers
 from .problems.base import Evaluation
 
@@ -35,8 +36,69 @@ def genome_keys(genomes: np.ndarray) -> list:
     return [row.tobytes() for row in packed]
 
 
+class _IntIndex:
+    """Keys of genomes of at most 64 sites: their integers, in a compiled hash table."""
+
+    def __init__(self) -> None:
+        self.keys, self.rows = K.new_table()
+        self.count = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def room(self, n: int) -> None:
+        """Grow the table so that ``n`` more keys keep it at most half full."""
+        capacity = len(self.keys)
+        while 2 * (self.count + n) > capacity:
+            capacity *= 2
+        if capacity != len(self.keys):
+            self.keys, self.rows = K.rehash(self.keys, self.rows, capacity)
+
+    def plan(self, genomes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return K.plan(self.keys, self.rows, genomes)
+
+    def insert(self, keys: np.ndarray, rows: np.ndarray, base: int) -> None:
+        self.room(len(rows))
+        self.count += K.insert(self.keys, self.rows, keys[rows], base)
+
+    def lookup(self, keys: np.ndarray) -> np.ndarray:
+        return K.lookup(self.keys, self.rows, keys)
+
+
+class _BytesIndex:
+    """Keys of longer genomes: their packed bits, in a dict."""
+
+    def __init__(self) -> None:
+        self.table: dict[bytes, int] = {}
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    def plan(self, genomes: np.ndarray) -> tuple[list, np.ndarray]:
+        keys = genome_keys(genomes)
+        table, first = self.table, {}
+        for i, k in enumerate(keys):
+            if k not in table and k not in first:
+                first[k] = i
+        return keys, np.fromiter(first.values(), dtype=np.int64, count=len(first))
+
+    def insert(self, keys: list, rows: np.ndarray, base: int) -> None:
+        table = self.table
+        for j, r in enumerate(rows.tolist()):
+            table.setdefault(keys[r], base + j)
+
+    def lookup(self, keys: list) -> np.ndarray:
+        table = self.table
+        return np.fromiter([table[k] for k in keys], dtype=np.int64, count=len(keys))
+
+
 class FitnessCache:
-    """Look-up table from genome key to the row of an ``Evaluation``."""
+    """Look-up table from genome to its evaluation (``plan``, then ``complete``).
+
+    The evaluations are rows of one growing store (``_cache_kernels``); the index
+    maps a genome's key to its row: a compiled table of integers for genomes of at
+    most 64 sites, a dict of packed bits for longer ones.
+    """
 
     def __init__(self, scope: str, n_constraints: int, n_peaks: int) -> None:
         if scope not in SCOPES:
@@ -44,62 +106,95 @@ class FitnessCache:
         self.scope = scope
         self.n_constraints = n_constraints
         self.n_peaks = n_peaks
-        self._index: dict[bytes, int] = {}
-        self._previous: dict[bytes, int] = {}
-        self._rows: list[Evaluation] = []
+        self._reset()
+
+    def _reset(self, capacity: int = 256) -> None:
+        self._index = None  # made for the genome length at the first plan
+        self._store = np.empty((capacity, 2 + self.n_constraints + self.n_peaks))
         self._size = 0
-        self._store = Evaluation.concatenate([], n_constraints, n_peaks)
 
     def __len__(self) -> int:
-        return len(self._index)
+        return 0 if self._index is None else len(self._index)
 
-    def __contains__(self, key: bytes) -> bool:
-        return key in self._index
+    def _index_for(self, genomes: np.ndarray):
+        if self._index is None:
+            self._index = _IntIndex() if genomes.shape[1] <= 64 else _BytesIndex()
+        return self._index
 
-    def _flat(self) -> Evaluation:
-        if self._rows:
-            self._store = Evaluation.concatenate(
-                [self._store, *self._rows], self.n_constraints, self.n_peaks
-            )
-            self._rows = []
-        return self._store
-
-    def add(self, keys: list[bytes], evaluation: Evaluation) -> None:
-        """Remember the evaluations of ``keys`` (ignored for scope ``none``)."""
-        if self.scope == "none" or not keys:
-            return
+    def _room(self, n: int) -> int:
+        """The first of ``n`` free store rows (the store doubles when full)."""
+        if self._size + n > len(self._store):
+            grown = np.empty((max(2 * len(self._store), self._size + n), self._store.shape[1]))
+            grown[: self._size] = self._store[: self._size]
+            self._store = grown
         base = self._size
-        for i, k in enumerate(keys):
-            self._index.setdefault(k, base + i)
-        self._rows.append(evaluation)
-        self._size += len(keys)
+        self._size += n
+        return base
+
+    def plan(self, genomes: np.ndarray) -> tuple:
+        """``(keys, rows)``: every row's key and the rows to analyse (the first row of
+        each genome not in the cache)."""
+        genomes = np.ascontiguousarray(genomes, dtype=np.uint8)
+        return self._index_for(genomes).plan(genomes)
+
+    def complete(self, keys, todo: np.ndarray, analysed: Evaluation) -> Evaluation:
+        """Store ``analysed`` (the evaluations of rows ``todo``) and return every row's."""
+        e = analysed
+        base = self._room(len(todo))
+        index = self._index
+        if isinstance(index, _IntIndex):
+            index.room(len(todo))
+            added, parts = K.complete(
+                index.keys,
+                index.rows,
+                keys,
+                todo,
+                base,
+                self._store,
+                e.objective,
+                e.constraints,
+                e.peaks,
+                e.diverged,
+            )
+            index.count += added
+        else:
+            self._index.insert(keys, todo, base)
+            K.put_rows(self._store, base, e.objective, e.constraints, e.peaks, e.diverged)
+            parts = self._take(self._index.lookup(keys))
+        result = Evaluation(*parts)
+        self.end_generation(keys)
+        return result
+
+    def _take(self, rows: np.ndarray):
+        return K.take_rows(self._store, rows, self.n_constraints, self.n_peaks)
+
+    def get(self, genomes: np.ndarray) -> Evaluation:
+        """Evaluations of ``genomes``, all of which must be in the cache."""
+        keys, todo = self.plan(genomes)
+        if len(todo):
+            raise KeyError(f"{len(todo)} of the genomes are not in the cache")
+        return Evaluation(*self._take(self._index.lookup(keys)))
 
     def add_generation(self, genomes: np.ndarray, evaluation: Evaluation) -> None:
         """Remember a recorded generation's designs not yet known (resume, warm start,
         migrants); with scope ``generation`` the table then holds exactly this generation."""
-        keys = genome_keys(genomes)
-        first: dict[bytes, int] = {}
-        for i, k in enumerate(keys):
-            if k not in self._index and k not in first:
-                first[k] = i
-        if first:
-            rows = np.fromiter(first.values(), dtype=np.int64, count=len(first))
-            self.add(list(first), evaluation.take(rows))
-        self.end_generation(keys)
+        if self.scope == "none":
+            return
+        keys, todo = self.plan(genomes)
+        self.complete(keys, todo, evaluation.take(todo))
 
-    def get(self, keys: list[bytes]) -> Evaluation:
-        """Evaluations of ``keys``, all of which must be present."""
-        return self._flat().take(np.array([self._index[k] for k in keys], dtype=np.int64))
-
-    def end_generation(self, keys: list[bytes]) -> None:
+    def end_generation(self, keys) -> None:
         """Close a generation; scope ``generation`` then keeps only these designs."""
         if self.scope != "generation":
             return
-        flat = self._flat()
-        unique = list(dict.fromkeys(keys))
-        kept = flat.take(np.array([self._index[k] for k in unique], dtype=np.int64))
-        self._index = {k: i for i, k in enumerate(unique)}
-        self._store, self._rows, self._size = kept, [], len(unique)
+        kept = Evaluation(*self._take(self._index.lookup(keys)))
+        index_type = type(self._index)
+        self._reset()
+        self._index = index_type()
+        rows = np.arange(len(keys), dtype=np.int64)
+        base = self._room(len(keys))
+        self._index.insert(keys, rows, base)  # repeats keep their first row
+        K.put_rows(self._store, base, kept.objective, kept.constraints, kept.peaks, kept.diverged)
 
 
 class CachedEvaluation:
@@ -121,26 +216,18 @@ class CachedEvaluation:
         """First half of a call: the designs that need an analysis, and how to assemble."""
         if self.cache.scope == "none":
             return (None, None), designs
-        keys = genome_keys(genomes)
-        first: dict[bytes, int] = {}
-        for i, k in enumerate(keys):
-            if k not in self.cache and k not in first:
-                first[k] = i
-        rows = np.fromiter(first.values(), dtype=np.int64, count=len(first))
-        return (keys, list(first)), designs[rows]
+        keys, todo = self.cache.plan(genomes)
+        return (keys, todo), designs[todo]
 
     def complete(self, plan: tuple, analysed: Evaluation) -> Evaluation:
         """Second half: merge the analyses of ``plan``'s designs with the cache hits."""
-        keys, new_keys = plan
+        keys, todo = plan
         if keys is None:
             result = analysed
             self.last_new, self.last_hits = len(analysed.objective), 0
         else:
-            if new_keys:
-                self.cache.add(new_keys, analysed)
-            result = self.cache.get(keys)
-            self.cache.end_generation(keys)
-            self.last_new, self.last_hits = len(new_keys), len(keys) - len(new_keys)
+            result = self.cache.complete(keys, todo, analysed)
+            self.last_new, self.last_hits = len(todo), len(keys) - len(todo)
         self.total_new += self.last_new
         return result
 

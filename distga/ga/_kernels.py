@@ -99,3 +99,143 @@ def share_of(genomes, row):
         if equal:
             same += 1
     return same / n
+
+
+@njit(cache=True)
+def cross_and_mutate(parents, cross_draws, probability, cuts, flips, rate):
+    """``apply_mutation(apply_crossover(parents, cross_draws < probability, cuts), flips, rate)``
+    in one pass over the children."""
+    n, length = parents.shape
+    children = parents.copy()
+    for p in range(cross_draws.shape[0]):
+        if cross_draws[p] < probability:
+            a, b = 2 * p, 2 * p + 1
+            for s in range(cuts[p], length):
+                children[a, s] = parents[b, s]
+                children[b, s] = parents[a, s]
+    for i in range(n):
+        for s in range(length):
+            if flips[i, s] < rate:
+                children[i, s] ^= 1
+    return children
+
+
+@njit(cache=True)
+def rank_breed(genomes, fitness, cum, spins, cross_draws, probability, cuts, flips, rate):
+    """One generation of children by rank roulette, one-point crossover and mutation.
+
+    The same arithmetic as ``rank_selection`` then ``cross_and_mutate``: the pool is
+    ``order[min(searchsorted(cum, spin * cum[-1], "right"), n - 1)]`` with ``order``
+    the stable ranking of ``fitness`` from best to worst.
+    """
+    n = fitness.shape[0]
+    order = np.argsort(-fitness, kind="mergesort")
+    total = cum[-1]
+    pool = np.empty((spins.shape[0], genomes.shape[1]), dtype=genomes.dtype)
+    for i in range(spins.shape[0]):
+        r = np.searchsorted(cum, spins[i] * total, side="right")
+        pool[i] = genomes[order[min(r, n - 1)]]
+    return cross_and_mutate(pool, cross_draws, probability, cuts, flips, rate)
+
+
+@njit(cache=True)
+def decode_values(genomes, lower, upper, bits, gray):
+    """(n, n_var) designs ``lower + (upper - lower) * (level / (2**bits - 1))`` of genomes."""
+    n_var = lower.shape[0]
+    levels = decode_levels(genomes, n_var, bits, gray)
+    top = float((1 << bits) - 1)
+    out = np.empty((genomes.shape[0], n_var))
+    for i in range(genomes.shape[0]):
+        for v in range(n_var):
+            out[i, v] = lower[v] + (upper[v] - lower[v]) * (levels[i, v] / top)
+    return out
+
+
+@njit(cache=True)
+def assess_arrays(objective, constraints, diverged, genomes, fmax, alpha, eta):
+    """Fitness, the best row (the first of the fittest), its share of the rows, feasibility,
+    and the best feasible row (the first of the fittest feasible ones; -1 if none)."""
+    fitness = penalised(objective, constraints, diverged, fmax, alpha, eta)
+    n, m = constraints.shape
+    feasible = np.empty(n, dtype=np.bool_)
+    best = 0
+    best_feasible = -1
+    for i in range(n):
+        ok = not diverged[i]
+        for j in range(m):
+            if not constraints[i, j] <= 0.0:
+                ok = False
+        feasible[i] = ok
+        if fitness[i] > fitness[best]:
+            best = i
+        if ok and (best_feasible < 0 or fitness[i] > fitness[best_feasible]):
+            best_feasible = i
+    return fitness, best, share_of(genomes, best), feasible, best_feasible
+
+
+# -- draws straight from a numpy bit generator ---------------------------------------
+# ``rng.bit_generator.ctypes`` gives the C functions and the state of a generator
+# (numpy's documented interface for compiled code). The loops below make the same
+# calls to them as ``Generator.random`` and ``Generator.integers`` do, so the stream,
+# the draws and the state afterwards are those of the numpy calls they replace.
+
+
+@njit(cache=True)
+def _uniforms(next_double, state, out):
+    """``out[:] = rng.random(out.shape)`` (one double a call, C order)."""
+    flat = out.reshape(-1)
+    for i in range(flat.shape[0]):
+        flat[i] = next_double(state)
+
+
+@njit(cache=True)
+def _bounded(next_uint32, state, span):
+    """An integer in ``0..span`` as ``Generator.integers`` draws it for a span below
+    2**32 - 1: Lemire's multiply-and-reject on 32-bit draws."""
+    if span == 0:
+        return np.int64(0)
+    excl = np.uint64(span) + np.uint64(1)
+    m = np.uint64(next_uint32(state)) * excl
+    leftover = m & np.uint64(0xFFFFFFFF)
+    if leftover < excl:
+        threshold = (np.uint64(0xFFFFFFFF) - np.uint64(span)) % excl
+        while leftover < threshold:
+            m = np.uint64(next_uint32(state)) * excl
+            leftover = m & np.uint64(0xFFFFFFFF)
+    return np.int64(m >> np.uint64(32))
+
+
+@njit(cache=True)
+def _pair_and_flip_draws(next_double, next_uint32, state, n, length):
+    """The crossover draws ``rng.random(n // 2)``, the cuts ``rng.integers(1, length,
+    n // 2)`` (zeros without a draw for one-site genomes) and the mutation draws
+    ``rng.random((n, length))``, in that order."""
+    n_pairs = n // 2
+    cross = np.empty(n_pairs)
+    _uniforms(next_double, state, cross)
+    cuts = np.zeros(n_pairs, dtype=np.int64)
+    if length > 1:
+        for p in range(n_pairs):
+            cuts[p] = 1 + _bounded(next_uint32, state, length - 2)
+    flips = np.empty((n, length))
+    _uniforms(next_double, state, flips)
+    return cross, cuts, flips
+
+
+@njit(cache=True)
+def rank_breed_drawing(
+    next_double, next_uint32, state, genomes, fitness, cum, n, probability, rate
+):
+    """``rank_breed`` with its draws (spins, crossover, cuts, mutation) made here."""
+    spins = np.empty(n)
+    _uniforms(next_double, state, spins)
+    cross, cuts, flips = _pair_and_flip_draws(next_double, next_uint32, state, n, genomes.shape[1])
+    return rank_breed(genomes, fitness, cum, spins, cross, probability, cuts, flips, rate)
+
+
+@njit(cache=True)
+def cross_and_mutate_drawing(next_double, next_uint32, state, parents, probability, rate):
+    """``cross_and_mutate`` of a drawn pool, with its draws made here."""
+    n, length = parents.shape
+    cross, cuts, flips = _pair_and_flip_draws(next_double, next_uint32, state, n, length)
+    return cross_and_mutate(parents, cross, probability, cuts, flips, rate)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import decode_levels
+from ._kernels import decode_levels, decode_values
 
 
 @dataclass(frozen=True)
@@ -70,8 +70,14 @@ class Encoding:
         return bits.reshape(levels.shape[0], self.length).astype(np.uint8)
 
     def decode(self, genomes: np.ndarray) -> np.ndarray:
-        """(n, n_var) float64 designs of ``genomes``."""
-        return self.values(self.levels(genomes))
+        """(n, n_var) float64 designs of ``genomes`` (``values(levels(genomes))``, compiled)."""
+        return decode_values(
+            np.ascontiguousarray(genomes, dtype=np.uint8),
+            self.lower,
+            self.upper,
+            self.bits,
+            self.gray,
+        )
 
     def values(self, levels: np.ndarray) -> np.ndarray:
         return self.lower + (self.upper - self.lower) * (levels / (self.n_levels - 1))

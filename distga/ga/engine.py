@@ -25,16 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import share_of
+from ._kernels import assess_arrays, cross_and_mutate_drawing, rank_breed_drawing
 from .encoding import Encoding
-from .fitness import FitnessConfig, penalised_fitness
-from .operators import (
-    bit_flip_mutation,
-    one_point_crossover,
-    rank_order,
-    rank_selection,
-    tournament_selection,
-)
+from .fitness import FitnessConfig
+from .operators import cumulative_rank_probabilities, rank_order, tournament_selection
 
 SELECTIONS = ("rank", "tournament")
 DEFAULT_FITNESS = FitnessConfig()
@@ -103,19 +97,32 @@ class Generation:
     best_index: int
     best_share: float
     stop_reason: str | None
+    best_feasible_index: int = -1  # the fittest feasible design, -1 when none is
 
 
 def breed(
     genomes: np.ndarray, fitness: np.ndarray, rng: np.random.Generator, config: GAConfig
 ) -> np.ndarray:
-    """The next generation's genomes from the current one (selection, crossover, mutation)."""
+    """The next generation's genomes from the current one (selection, crossover, mutation).
+
+    The draws and the arithmetic are those of ``rank_selection`` (or
+    ``tournament_selection``), ``one_point_crossover`` and ``bit_flip_mutation``
+    applied in turn; the draws are made from ``rng``'s bit generator and the loops run
+    in one compiled call.
+    """
     n = config.population
+    bits = rng.bit_generator.ctypes
+    pc, pm = config.crossover_probability, config.mutation_probability
     if config.selection == "rank":
-        idx = rank_selection(fitness, n, rng, config.rank_pressure)
+        cum = cumulative_rank_probabilities(len(fitness), config.rank_pressure)
+        children = rank_breed_drawing(
+            bits.next_double, bits.next_uint32, bits.state_address, genomes, fitness, cum, n, pc, pm
+        )
     else:
-        idx = tournament_selection(fitness, n, rng, config.tournament_size)
-    children = one_point_crossover(genomes[idx], rng, config.crossover_probability)
-    children = bit_flip_mutation(children, rng, config.mutation_probability)
+        pool = genomes[tournament_selection(fitness, n, rng, config.tournament_size)]
+        children = cross_and_mutate_drawing(
+            bits.next_double, bits.next_uint32, bits.state_address, pool, pc, pm
+        )
     if config.elitism:
         children[n - config.elitism :] = genomes[rank_order(fitness)[: config.elitism]]
     return children
@@ -145,21 +152,25 @@ def assess(
     designs: np.ndarray | None = None,
 ) -> Generation:
     """Fitness, best design, its share and the stop decision of an evaluated generation."""
-    fitness = penalised_fitness(
-        evaluation.objective, evaluation.constraints, evaluation.diverged, fitness_config
+    fc = fitness_config
+    fitness, best, share, feasible, best_feasible = assess_arrays(
+        np.ascontiguousarray(evaluation.objective, dtype=np.float64),
+        np.ascontiguousarray(evaluation.constraints, dtype=np.float64),
+        np.ascontiguousarray(evaluation.diverged, dtype=np.bool_),
+        np.ascontiguousarray(genomes, dtype=np.uint8),
+        float(fc.fmax),
+        float(fc.alpha),
+        float(fc.eta),
     )
-    best = int(rank_order(fitness)[0])
-    share = float(share_of(genomes, best))
     reason = stop_reason(
-        generation,
-        share,
-        float(evaluation.objective[best]),
-        bool(evaluation.feasible[best]),
-        config,
+        generation, share, float(evaluation.objective[best]), bool(feasible[best]), config
     )
     if designs is None:
         designs = encoding.decode(genomes)
-    return Generation(generation, genomes, designs, evaluation, fitness, best, share, reason)
+    evaluation.know_feasible(feasible)
+    return Generation(
+        generation, genomes, designs, evaluation, fitness, best, share, reason, best_feasible
+    )
 
 
 def evolve(

@@ -42,14 +42,14 @@ def rank_selection(
     comes out in spin order, which is random.
     """
     order = rank_order(fitness)
-    cum = _cumulative_rank_probabilities(len(fitness), pressure)
+    cum = cumulative_rank_probabilities(len(fitness), pressure)
     spins = rng.random(n_select) * cum[-1]
     ranks = np.minimum(np.searchsorted(cum, spins, side="right"), len(fitness) - 1)
     return order[ranks]
 
 
 @lru_cache(maxsize=64)
-def _cumulative_rank_probabilities(n: int, pressure: float) -> np.ndarray:
+def cumulative_rank_probabilities(n: int, pressure: float) -> np.ndarray:
     cum = np.cumsum(linear_rank_probabilities(n, pressure))
     cum.flags.writeable = False
     return cum

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -26,10 +27,14 @@ class Evaluation:
     peaks: np.ndarray
     diverged: np.ndarray
 
-    @property
+    @cached_property
     def feasible(self) -> np.ndarray:
         """(n,) True where every constraint holds and the analysis did not diverge."""
         return np.all(self.constraints <= 0.0, axis=1) & ~self.diverged
+
+    def know_feasible(self, feasible: np.ndarray) -> None:
+        """Record ``feasible`` computed elsewhere (it must equal the property's value)."""
+        self.__dict__["feasible"] = feasible
 
     def take(self, index: np.ndarray) -> Evaluation:
         """The evaluations at ``index`` (any integer index array or mask)."""
