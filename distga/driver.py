@@ -22,7 +22,7 @@ from .config import Job, job_from_text
 from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
 from .problems import Evaluation, make_problem
-from .runlog import BackgroundWriter, RunReader, RunWriter, repair
+from .runlog import RunReader, WriterProcess, repair
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 
@@ -56,7 +56,15 @@ class RunResult:
 
 
 def _rng_json(rng: np.random.Generator) -> bytes:
-    return json.dumps(rng.bit_generator.state).encode()
+    """The generator's state as JSON (``bit_generator.state``; PCG64's written directly)."""
+    st = rng.bit_generator.state
+    if st["bit_generator"] == "PCG64":
+        s = st["state"]
+        return (
+            f'{{"bit_generator": "PCG64", "state": {{"state": {s["state"]}, "inc": {s["inc"]}}}, '
+            f'"has_uint32": {st["has_uint32"]}, "uinteger": {st["uinteger"]}}}'
+        ).encode()
+    return json.dumps(st).encode()
 
 
 def _progress_line(gen: Generation, new: int, hits: int, seconds: float) -> str:
@@ -155,9 +163,9 @@ class Runner:
             "compile_seconds": compile_seconds,
         }
 
-    def _new_writer(self, compile_seconds: float) -> RunWriter:
+    def _create_log(self, writer: WriterProcess, compile_seconds: float) -> None:
         p = self.problem
-        return RunWriter(
+        writer.create(
             self.out,
             self._attrs(compile_seconds),
             n_islands=1,
@@ -173,21 +181,15 @@ class Runner:
     def _record(
         self, writer, gen: Generation, rng, seconds: float, timing, master_overhead: float
     ) -> None:
-        """Queue generation ``gen`` for the run log (written on the writer's thread)."""
+        """Send generation ``gen`` to the run log's writer process and commit it."""
         row = gen.generation - 1
-        data = generation_row(gen, self.cached, seconds, rng)
+        writer.append_population(0, row, generation_row(gen, self.cached, seconds, rng))
+        writer.append_timing(row, timing, master_overhead)
         improved = improved_best(gen, self.best, island=0)
         if improved is not None:
             self.best = improved
-
-        def write(w: RunWriter) -> None:
-            w.append_population(0, row, data)
-            w.append_timing(row, timing, master_overhead)
-            if improved is not None:
-                w.set_best(**improved)
-            w.commit(row + 1)
-
-        writer.submit(write)
+            writer.set_best(**improved)
+        writer.commit(row + 1)
 
     # -- resume ------------------------------------------------------------
     def _restore(self, reader: RunReader, rng: np.random.Generator) -> Generation:
@@ -204,6 +206,16 @@ class Runner:
 
     # -- the loop ----------------------------------------------------------
     def run(self, resume: bool = False) -> RunResult:
+        writer = WriterProcess()  # started first: its imports overlap the warm-up
+        try:
+            result = self._run(writer, resume)
+        except BaseException:
+            writer.abandon()
+            raise
+        writer.close()
+        return result
+
+    def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rng = np.random.default_rng(self.job.seed)
         self.best = None
         last = None
@@ -226,7 +238,7 @@ class Runner:
                 self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
                 return self._result(status, last.stop_reason, last.generation, 0.0)
             repair(self.out)
-            writer = BackgroundWriter(RunWriter.reopen(self.out))
+            writer.reopen(self.out)
             writer.set_status("running")
             if last.stop_reason is not None:  # it had finished but was not marked so
                 writer.set_status(_status_of(last.stop_reason), last.stop_reason)
@@ -236,7 +248,7 @@ class Runner:
                 )
         else:
             self.prefill_cache()
-            writer = BackgroundWriter(self._new_writer(compile_seconds))
+            self._create_log(writer, compile_seconds)
         if not self.quiet:
             self.print(
                 f"compile/load {compile_seconds:.2f} s on {self.evaluator.n_ranks} "
@@ -386,10 +398,18 @@ def generation_row(gen: Generation, cached: CachedEvaluation, seconds: float, rn
 
 
 def improved_best(gen: Generation, best: dict | None, island: int) -> dict | None:
-    """The ``best`` record of ``gen``'s best design if it beats ``best``, else None."""
+    """The ``best`` record of ``gen``'s best design if it beats ``best``, else None.
+
+    Feasible beats infeasible, then higher fitness wins; a tie keeps the earlier design.
+    """
+    feasible = gen.best_feasible_index >= 0
     b = best_candidate(gen)
-    if best is not None and not _better(gen, b, best):
-        return None
+    if best is not None:
+        if feasible != bool(best["feasible"]):
+            if not feasible:
+                return None
+        elif not gen.fitness[b] > best["fitness"]:
+            return None
     e = gen.evaluation
     return {
         "design": gen.designs[b].copy(),
@@ -400,24 +420,13 @@ def improved_best(gen: Generation, best: dict | None, island: int) -> dict | Non
         "peaks": e.peaks[b].copy(),
         "generation": gen.generation,
         "population": island,
-        "feasible": bool(e.feasible[b]),
+        "feasible": feasible,
     }
 
 
 def best_candidate(gen: Generation) -> int:
     """The generation's best design: the fittest feasible one, else the fittest."""
-    feasible = np.flatnonzero(gen.evaluation.feasible)
-    if len(feasible):
-        return int(feasible[np.argmax(gen.fitness[feasible])])
-    return gen.best_index
-
-
-def _better(gen: Generation, i: int, best: dict) -> bool:
-    """Feasible beats infeasible; then higher fitness; ties keep the earlier design."""
-    feasible = bool(gen.evaluation.feasible[i])
-    if feasible != bool(best["feasible"]):
-        return feasible
-    return bool(gen.fitness[i] > best["fitness"])
+    return gen.best_feasible_index if gen.best_feasible_index >= 0 else gen.best_index
 
 
 def _status_of(stop_reason: str) -> str:

@@ -134,6 +134,10 @@ def test_worker_killed_mid_run_ends_the_job(tmp_path):
     assert r.returncode != 0
     with h5py.File(out, "r", swmr=True) as f:
         assert f.attrs["generations"] >= 1
+        # the launcher kills rank 0 too; its writer process closes the log
+        assert f.attrs["status"] in ("failed", "interrupted"), f.attrs["status"]
+        n = f.attrs["generations"]
+        assert f["populations/0/objective"].shape[0] == n
 
 
 def test_small_batches_stay_on_rank_0_and_change_nothing(tmp_path):

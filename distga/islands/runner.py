@@ -44,7 +44,7 @@ from ..driver import (
 )
 from ..ga import Encoding, Generation, assess, breed
 from ..problems import make_problem
-from ..runlog import RunReader, RunWriter, repair
+from ..runlog import RunReader, WriterProcess, repair
 from .migration import migrate, topology_edges
 
 
@@ -113,7 +113,7 @@ class IslandRunner:
             out = [c.complete(p, results[i]) for i, (c, p) in enumerate(zip(self.cached, plans))]
         return out
 
-    def _writer(self, compile_seconds: float) -> RunWriter:
+    def _create_log(self, writer: WriterProcess, compile_seconds: float) -> None:
         p = self.problem
         attrs = {
             "job": self.job.text(),
@@ -126,7 +126,7 @@ class IslandRunner:
             "compile_seconds": compile_seconds,
             "island_ranks": json.dumps(self.router.island_ranks),
         }
-        return RunWriter(
+        writer.create(
             self.out,
             attrs,
             n_islands=self.k,
@@ -163,6 +163,16 @@ class IslandRunner:
         return gens, done
 
     def run(self, resume: bool = False) -> RunResult:
+        writer = WriterProcess()  # started first: its imports overlap the warm-up
+        try:
+            result = self._run(writer, resume)
+        except BaseException:
+            writer.abandon()
+            raise
+        writer.close()
+        return result
+
+    def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rngs, mig_rng = island_streams(self.job.seed, self.k)
         compile_seconds = self.router.warm_up()
         gens: list[Generation] | None = None
@@ -191,10 +201,10 @@ class IslandRunner:
                     self.problem.names,
                 )
             repair(self.out)
-            writer = RunWriter.reopen(self.out)
+            writer.reopen(self.out)
             writer.set_status("running")
         else:
-            writer = self._writer(compile_seconds)
+            self._create_log(writer, compile_seconds)
         if not self.quiet:
             self.print(
                 f"compile/load {compile_seconds:.2f} s; {self.k} islands on "

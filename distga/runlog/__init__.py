@@ -8,16 +8,15 @@ from .hdf5 import (
     FORMAT,
     FORMAT_VERSION,
     STATUSES,
-    BackgroundWriter,
     RunLogError,
     RunReader,
     RunWriter,
     library_versions,
     repair,
 )
+from .service import WriterProcess
 
 __all__ = [
-    "BackgroundWriter",
     "FORMAT",
     "FORMAT_VERSION",
     "STATUSES",
@@ -26,4 +25,5 @@ __all__ = [
     "RunWriter",
     "library_versions",
     "repair",
+    "WriterProcess",
 ]

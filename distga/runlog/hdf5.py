@@ -62,6 +62,27 @@ _TIMING = ("rank_busy", "rank_comm", "rank_idle", "rank_designs")
 _MIGRATION_FIELDS = ("generation", "source", "target", "objective")
 
 
+def population_buffers(data: dict) -> list:
+    """One generation's population row (``append_population``'s ``data``) as buffers of
+    its fields in the datasets' order and types; joined, ``append_population_packed``
+    reads them."""
+    parts = []
+    for name, (_, dtype, _) in _PER_GENERATION.items():
+        v = data[name]
+        if isinstance(v, bytes):
+            if len(v) > RNG_BYTES:
+                raise RunLogError(f"{name}: {len(v)} bytes, more than the {RNG_BYTES} it holds")
+            parts.append(v.ljust(RNG_BYTES, b"\0"))
+        else:
+            parts.append(np.ascontiguousarray(v, dtype=dtype))
+    return parts
+
+
+def pack_population(data: dict) -> bytes:
+    """``population_buffers`` joined into one bytes object."""
+    return b"".join(memoryview(b).cast("B") for b in population_buffers(data))
+
+
 def library_versions() -> dict[str, str]:
     return {"h5py": h5py.__version__, "hdf5": h5py.version.hdf5_version}
 
@@ -79,7 +100,7 @@ class _Rows:
     """
 
     BLOCK = 64
-    __slots__ = ("ds", "tail", "dtype", "mspace", "fspace", "length", "zeros")
+    __slots__ = ("ds", "tail", "dtype", "mspace", "fspace", "length", "zeros", "count")
 
     def __init__(self, ds: h5py.Dataset) -> None:
         self.ds = ds
@@ -89,6 +110,7 @@ class _Rows:
         self.length = ds.shape[0]
         self.fspace = ds.id.get_space()
         self.zeros = (0,) * len(self.tail)
+        self.count = int(np.prod(self.tail, dtype=np.int64))
 
     def put(self, row: int, value) -> None:
         dsid = self.ds.id
@@ -255,6 +277,20 @@ class RunWriter:
         for name in _PER_GENERATION:
             rows[name].put(row, data[name])
 
+    def append_population_packed(self, island: int, row: int, payload: bytes) -> None:
+        """``append_population`` of a row packed by ``pack_population``."""
+        rows = self._pop_rows[island]
+        offset = 0
+        for name in _PER_GENERATION:
+            r = rows[name]
+            r.put(row, np.frombuffer(payload, r.dtype, count=r.count, offset=offset))
+            offset += r.count * r.dtype.itemsize
+        if offset != len(payload):
+            raise RunLogError(
+                f"a packed row of population {island} holds {len(payload)} bytes, "
+                f"not the {offset} its datasets need"
+            )
+
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
         t = self._timing_rows
         t["rank_busy"].put(row, timing.busy)
@@ -296,12 +332,13 @@ class RunWriter:
         self.f.flush()
         self.generations = generations
 
-    def set_status(self, status: str, stop_reason: str = "") -> None:
+    def set_status(self, status: str, stop_reason: str = "", flush: bool = True) -> None:
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}")
         self.f.attrs["status"] = status
         self.f.attrs["stop_reason"] = stop_reason
-        self.f.flush()
+        if flush:
+            self.f.flush()
 
     def set_attr(self, key: str, value) -> None:
         self.f.attrs[key] = value
@@ -316,45 +353,6 @@ class RunWriter:
             finally:
                 self._marker = None
                 self.f.close()
-
-
-class BackgroundWriter:
-    """Run a ``RunWriter``'s appends on one background thread, one generation at a time.
-
-    ``submit(fn)`` first waits for the previous generation's write (so at most one
-    generation is ever pending, and a kill loses at most it and the one being
-    computed), then starts ``fn(writer)`` on the thread and returns; the kernels
-    release the GIL, so the write overlaps the next generation's analysis. An
-    error in a write is raised by the next ``submit`` or ``drain``. Every other
-    method drains first and then runs on the caller's thread.
-    """
-
-    def __init__(self, writer: RunWriter) -> None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        self.writer = writer
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="distga-runlog")
-        self._pending = None
-
-    def submit(self, fn) -> None:
-        self.drain()
-        self._pending = self._pool.submit(fn, self.writer)
-
-    def drain(self) -> None:
-        if self._pending is not None:
-            pending, self._pending = self._pending, None
-            pending.result()
-
-    def set_status(self, status: str, stop_reason: str = "") -> None:
-        self.drain()
-        self.writer.set_status(status, stop_reason)
-
-    def close(self) -> None:
-        try:
-            self.drain()
-        finally:
-            self._pool.shutdown(wait=True)
-            self.writer.close()
 
 
 def _open_read(path) -> h5py.File:

@@ -1,0 +1,339 @@
+"""The run log's writer in a child process of its own.
+
+The GA's process (rank 0) hands every write to a small child process that owns
+the ``RunWriter``; the child does all the HDF5 work, so none of it holds the
+GA's interpreter lock or its core, and a run log outlives the process that
+feeds it:
+
+* the child starts in a session of its own and ignores the signals a terminal,
+  a scheduler or an MPI launcher sends (SIGINT, SIGTERM, SIGUSR1, SIGUSR2,
+  SIGHUP); it stops when it is told to close, or when its input ends;
+* input that ends without a ``close`` means rank 0 died (a SIGKILL, an MPI
+  launcher cleaning up after a killed worker, the out-of-memory killer). The
+  child then trims the file to its committed generations, sets ``status`` to
+  ``failed`` (unless an ending status was already set), closes it and says so
+  on standard error. The file is clean, readable and can be resumed.
+
+Messages are length-prefixed pickles: a list of ``(op, args, kwargs)`` one
+way, an ``(ok, error)`` answer to each list the other. Writes are queued and
+go with the next ``commit`` as one message (one pickle and one pipe write a
+generation); ``WriterProcess`` waits for the answer to commit ``g - 1`` before
+it sends commit ``g``: at most one generation is ever on its way, as with a
+writer in the same process. The first error in the child is kept and
+returned at the next answered call, where it is raised as ``RunLogError`` with
+the child's traceback; later writes are skipped.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import pickle
+import signal
+import struct
+import subprocess
+import sys
+import time
+import traceback
+from types import SimpleNamespace
+
+import numpy as np
+
+from .hdf5 import RunLogError, population_buffers
+
+PROFILE = bool(os.environ.get("DISTGA_PROF"))
+_FRAME = struct.Struct("<Q")  # a message's length
+_RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
+_ROW = struct.Struct("<qq")  # population row: island, row
+_TIMING = struct.Struct("<qdq")  # timing row: row, master overhead, ranks
+_COMMIT = struct.Struct("<q")
+PICKLED, POPULATION, TIMING, COMMIT = range(4)
+_IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
+POSTMORTEM_SECONDS = 30  # the child's limit for closing a file whose feeder died
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view) :]
+
+
+def _write_buffers(fd: int, buffers: list, size: int) -> None:
+    """Write the buffers in order with one system call where the pipe takes them all."""
+    done = os.writev(fd, buffers) if len(buffers) <= 256 else 0
+    if done < size:  # a partial write: send the rest in order
+        rest = b"".join(memoryview(b).cast("B") for b in buffers)[done:]
+        _write_all(fd, rest)
+
+
+def _read_exact(fd: int, n: int) -> bytes | None:
+    """``n`` bytes, or None at end of input (a message cut short counts as none)."""
+    parts, left = [], n
+    while left:
+        chunk = os.read(fd, min(left, 1 << 20))
+        if not chunk:
+            return None
+        parts.append(chunk)
+        left -= len(chunk)
+    return b"".join(parts)
+
+
+def _read_frame(fd: int) -> bytes | None:
+    head = _read_exact(fd, _FRAME.size)
+    if head is None:
+        return None
+    return _read_exact(fd, _FRAME.unpack(head)[0])
+
+
+def _records(frame: bytes):
+    """The ``(code, body)`` records of a message."""
+    view, at = memoryview(frame), 0
+    while at < len(frame):
+        code, n = _RECORD.unpack_from(frame, at)
+        at += _RECORD.size
+        yield code, view[at : at + n]
+        at += n
+
+
+_exiting: list[subprocess.Popen] = []  # closed writers, reaped at the next start or at exit
+
+
+def _reap(wait: bool = False) -> None:
+    for proc in list(_exiting):
+        try:
+            code = proc.wait(timeout=POSTMORTEM_SECONDS) if wait else proc.poll()
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            code = proc.wait()
+        if code is not None:
+            _exiting.remove(proc)
+
+
+atexit.register(_reap, wait=True)
+
+
+class WriterProcess:
+    """A ``RunWriter`` in a child process, with the ``RunWriter`` methods the runners use.
+
+    ``create(path, attrs, **shapes)`` or ``reopen(path)`` opens the file (and
+    raises the child's error there, before any generation); then
+    ``append_population``, ``append_timing``, ``append_migrations``,
+    ``append_migration_rng``, ``set_best`` and ``set_attr`` queue writes,
+    ``commit(g)`` makes them generation ``g``, ``set_status`` and ``close``
+    wait for everything before them.
+    """
+
+    def __init__(self) -> None:
+        _reap()
+        to_child, self._out = os.pipe()
+        self._in, from_child = os.pipe()
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "distga.runlog", str(to_child), str(from_child)],
+                pass_fds=(to_child, from_child),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+        finally:
+            os.close(to_child)
+            os.close(from_child)
+        self._queue: list = []  # records not yet sent (they go with the next commit)
+        self._queued = 0  # their bytes
+        self._waiting = 0  # answers not yet read
+        self._closed = False
+        self.path = None
+
+    # -- the channel --------------------------------------------------------
+    def _queue_record(self, code: int, *body) -> None:
+        """Queue a record whose body is the buffers ``body`` (bytes or contiguous arrays)."""
+        if self._closed:
+            raise RunLogError(f"{self.path}: the run log is closed")
+        n = sum([b.nbytes if isinstance(b, np.ndarray) else len(b) for b in body])
+        self._queue.append(_RECORD.pack(code, n))
+        self._queue.extend(body)
+        self._queued += _RECORD.size + n
+
+    def _call(self, op: str, *args, reply: bool = False, **kwargs) -> None:
+        """Queue ``RunWriter.op(*args, **kwargs)``; an answered call sends the queue."""
+        self._queue_record(PICKLED, pickle.dumps((op, args, kwargs), pickle.HIGHEST_PROTOCOL))
+        if reply:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Send the queued records as one message; its answer is read later."""
+        buffers, size = self._queue, self._queued
+        self._queue, self._queued = [], 0
+        try:
+            _write_buffers(self._out, [_FRAME.pack(size), *buffers], _FRAME.size + size)
+        except BrokenPipeError:
+            self._dead()
+        self._waiting += 1
+
+    def _answers(self, keep: int = 0) -> None:
+        """Read answers until at most ``keep`` are outstanding; raise the child's error."""
+        while self._waiting > keep:
+            answer = _read_frame(self._in)
+            if answer is None:
+                self._dead()
+            self._waiting -= 1
+            ok, payload = pickle.loads(answer)
+            if not ok:
+                raise RunLogError(f"writing the run log {self.path} failed:\n{payload}")
+
+    def _dead(self):
+        code = self._proc.poll()
+        self._closed = True
+        raise RunLogError(
+            f"the run log's writer process for {self.path} ended unexpectedly "
+            f"(exit {code}); its last committed generation is kept"
+        )
+
+    # -- opening ------------------------------------------------------------
+    def create(self, path, attrs: dict, **shapes) -> WriterProcess:
+        self.path = path
+        self._call("create", str(path), attrs, reply=True, **shapes)
+        self._answers()
+        return self
+
+    def reopen(self, path) -> WriterProcess:
+        self.path = path
+        self._call("reopen", str(path), reply=True)
+        self._answers()
+        return self
+
+    # -- the RunWriter interface ---------------------------------------------
+    def append_population(self, island: int, row: int, data: dict) -> None:
+        self._queue_record(POPULATION, _ROW.pack(island, row), *population_buffers(data))
+
+    def append_timing(self, row: int, timing, master_overhead: float) -> None:
+        self._queue_record(
+            TIMING,
+            _TIMING.pack(row, master_overhead, len(timing.busy)),
+            np.concatenate([timing.busy, timing.comm, timing.idle]).tobytes(),
+            np.ascontiguousarray(timing.designs, dtype=np.int64).tobytes(),
+        )
+
+    def append_migration_rng(self, row: int, state: bytes) -> None:
+        self._call("append_migration_rng", row, state)
+
+    def append_migrations(self, records: list[tuple]) -> None:
+        if records:
+            self._call("append_migrations", records)
+
+    def set_best(self, **values) -> None:
+        self._call("set_best", **values)
+
+    def set_attr(self, key: str, value) -> None:
+        self._call("set_attr", key, value)
+
+    def commit(self, generations: int) -> None:
+        """Commit generation ``generations``; waits only for the one before it."""
+        self._queue_record(COMMIT, _COMMIT.pack(generations))
+        self._flush()
+        self._answers(keep=1)
+
+    def set_status(self, status: str, stop_reason: str = "") -> None:
+        """Set the run's status; it goes with the next commit or ``close``."""
+        self._call("set_status", status, stop_reason)
+
+    def abandon(self) -> None:
+        """Close on an error path: never raises (the child closes the file itself)."""
+        try:
+            self.close()
+        except BaseException:
+            pass
+
+    def close(self) -> None:
+        """Close the file and end the child; raises a write error not yet raised."""
+        if self._closed:
+            return
+        try:
+            self._call("close", reply=True)
+            self._answers()
+        finally:
+            self._closed = True
+            os.close(self._out)
+            os.close(self._in)
+            # the file is closed; the child's exit (unmapping its libraries) takes a few
+            # milliseconds, so it is reaped later instead of waited for here
+            _exiting.append(self._proc)
+
+
+def _decode(code: int, body: memoryview) -> tuple:
+    """A record as ``(op, args, kwargs)`` of a ``RunWriter`` method."""
+    if code == PICKLED:
+        return pickle.loads(body)
+    if code == POPULATION:
+        island, row = _ROW.unpack_from(body)
+        return "append_population_packed", (island, row, body[_ROW.size :]), {}
+    if code == TIMING:
+        row, overhead, n = _TIMING.unpack_from(body)
+        f = np.frombuffer(body, np.float64, count=3 * n, offset=_TIMING.size)
+        designs = np.frombuffer(body, np.int64, count=n, offset=_TIMING.size + 24 * n)
+        timing = SimpleNamespace(busy=f[:n], comm=f[n : 2 * n], idle=f[2 * n :], designs=designs)
+        return "append_timing", (row, timing, overhead), {}
+    if code == COMMIT:
+        return "commit", _COMMIT.unpack_from(body), {}
+    raise RunLogError(f"unknown record {code} from the run's process")
+
+
+def _serve(rfd: int, wfd: int) -> int:
+    """The child's loop: apply each message's records, answer each message."""
+    from .hdf5 import RunWriter
+
+    for name in _IGNORED:
+        signal.signal(getattr(signal, name), signal.SIG_IGN)
+    writer = None
+    error = None  # the first failure's traceback, until it is answered
+    failed = False  # after a failure only set_status and close are still tried
+    status = "running"
+    while True:
+        frame = _read_frame(rfd)
+        if frame is None:  # the feeding process died without closing
+            break
+        ops = [_decode(code, body) for code, body in _records(frame)]
+        for i, (op, args, kwargs) in enumerate(ops):
+            if failed and (writer is None or op not in ("set_status", "close")):
+                continue
+            try:
+                if op == "create":
+                    writer = RunWriter(*args, **kwargs)
+                elif op == "reopen":
+                    writer = RunWriter.reopen(*args)
+                elif op == "set_status":
+                    closing = i + 1 < len(ops) and ops[i + 1][0] == "close"
+                    writer.set_status(*args, flush=not closing)  # close flushes anyway
+                    status = args[0]
+                elif op == "close":
+                    if writer is not None:
+                        w, writer = writer, None
+                        w.close()
+                else:
+                    getattr(writer, op)(*args, **kwargs)
+            except BaseException:
+                if not failed:
+                    error, failed = traceback.format_exc(), True
+        answer = pickle.dumps((error is None, error))
+        _write_all(wfd, _FRAME.pack(len(answer)) + answer)
+        error = None  # each failure is raised once, at the first answer after it
+        if ops and ops[-1][0] == "close":
+            return 0
+    if writer is None:
+        return 0
+    signal.alarm(POSTMORTEM_SECONDS)
+    committed = writer.generations
+    try:
+        if status == "running":
+            writer.set_status("failed", "the run's process ended without closing the log (killed?)")
+            status = "failed"
+    finally:
+        writer.close()
+    print(
+        f"distga: {writer.path}: the run's process ended unexpectedly; the log is closed "
+        f"with status {status} after {committed} committed generation(s) "
+        f"at {time.strftime('%H:%M:%S')}",
+        file=sys.stderr,
+        flush=True,
+    )
+    return 0

@@ -1,0 +1,149 @@
+"""The run log's writer process: round trip, errors, signals, and a feeder that dies."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from distga.evaluators.serial import RankTiming
+from distga.runlog import RunLogError, RunReader, WriterProcess
+
+SHAPES = dict(
+    n_islands=1, population=4, genome_length=6, n_var=2, n_constraints=6, n_peaks=2, n_ranks=2
+)
+
+
+def _row(g):
+    rng = np.random.default_rng(g)
+    return {
+        "genomes": rng.integers(0, 2, (4, 6), dtype=np.uint8),
+        "designs": rng.random((4, 2)),
+        "fitness": rng.random(4),
+        "objective": rng.random(4),
+        "diverged": np.array([False, True, False, False]),
+        "constraints": rng.random((4, 6)),
+        "peaks": rng.random((4, 2)),
+        "new_analyses": 3,
+        "cache_hits": 1,
+        "best_index": 2,
+        "best_share": 0.25,
+        "wall_time": 0.5 + g,
+        "rng_state": b'{"g": %d}' % g,
+    }
+
+
+def _timing(g):
+    t = RankTiming.zeros(2)
+    t.busy += [g, 2 * g]
+    t.designs += [g, 1]
+    return t
+
+
+def _write(w, generations):
+    for g in range(generations):
+        w.append_population(0, g, _row(g))
+        w.append_timing(g, _timing(g), 0.01 * g)
+        w.commit(g + 1)
+
+
+def test_generations_round_trip_through_the_writer_process(tmp_path):
+    out = tmp_path / "w.h5"
+    w = WriterProcess().create(out, {"job": "x", "seed": 1}, **SHAPES)
+    _write(w, 3)
+    w.set_best(objective=1.5, generation=2)
+    w.set_status("converged", "converged")
+    w.close()
+    w.close()  # a second close does nothing
+    with RunReader(out) as r:
+        assert r.generations == 3 and r.status == "converged"
+        pop = r.population()
+        for g in range(3):
+            for k, v in _row(g).items():
+                if k == "rng_state":
+                    assert pop[k][g].rstrip(b"\0") == v
+                else:
+                    assert np.array_equal(pop[k][g], v), k
+        t = r.timing()
+        assert np.array_equal(t["rank_busy"][2], [2, 4])
+        assert np.array_equal(t["rank_designs"][:, 1], [1, 1, 1])
+        assert r.best()["objective"] == 1.5
+        assert r.f["populations/0/objective"].shape == (3, 4)  # trimmed to the commits
+
+
+def test_a_write_error_is_raised_once_with_the_childs_traceback(tmp_path):
+    out = tmp_path / "e.h5"
+    w = WriterProcess().create(out, {"job": "x"}, **SHAPES)
+    _write(w, 2)
+    bad = _row(2)
+    bad["genomes"] = np.zeros((5, 6), np.uint8)  # a row of the wrong size
+    w.append_population(0, 2, bad)
+    w.commit(3)  # sent; its answer is read at the next commit
+    with pytest.raises(RunLogError, match="(?s)Traceback.*holds 970 bytes"):
+        w.commit(4)
+    w.set_status("failed", "bad row")
+    w.close()
+    with RunReader(out) as r:
+        assert r.generations == 2 and r.status == "failed"
+
+
+def test_creating_over_an_existing_file_fails_with_the_path(tmp_path):
+    out = tmp_path / "x.h5"
+    out.write_bytes(b"not a run")
+    w = WriterProcess()
+    with pytest.raises(RunLogError, match="x.h5"):
+        w.create(out, {"job": "x"}, **SHAPES)
+    w.abandon()
+    assert out.read_bytes() == b"not a run"
+
+
+def test_the_writer_ignores_scheduler_signals(tmp_path):
+    out = tmp_path / "s.h5"
+    w = WriterProcess().create(out, {"job": "x"}, **SHAPES)
+    _write(w, 1)
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+        os.kill(w._proc.pid, sig)
+    w.append_population(0, 1, _row(1))
+    w.append_timing(1, _timing(1), 0.0)
+    w.commit(2)
+    w.close()
+    with RunReader(out) as r:
+        assert r.generations == 2 and r.status == "running"
+
+
+FEEDER = textwrap.dedent(
+    """
+    import os, signal, sys
+    sys.path.insert(0, {tests!r})
+    from test_writer_process import SHAPES, _row, _timing, _write
+    from distga.runlog import WriterProcess
+    w = WriterProcess().create({out!r}, {{"job": "x"}}, **SHAPES)
+    _write(w, 3)
+    w.append_population(0, 3, _row(3))  # never committed
+    w.commit(3)  # waits for commit 2, so commit 3 is on its way when we die
+    os.kill(os.getpid(), signal.SIGKILL)
+    """
+)
+
+
+def test_a_killed_feeder_leaves_a_closed_file_marked_failed(tmp_path):
+    out = tmp_path / "k.h5"
+    tests = os.path.dirname(__file__)
+    p = subprocess.run(
+        [sys.executable, "-c", FEEDER.format(tests=tests, out=str(out))],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    # the writer keeps the feeder's stderr open until the file is closed, so the
+    # launcher (here: subprocess.run) returns only after that
+    assert p.returncode == -signal.SIGKILL
+    assert "ended unexpectedly" in p.stderr and "status failed" in p.stderr
+    with RunReader(out) as r:
+        assert r.status == "failed" and "killed" in r.attrs["stop_reason"]
+        assert r.generations == 3
+        assert r.f["populations/0/genomes"].shape[0] == 3
+        assert np.array_equal(r.population()["objective"][2], _row(2)["objective"])
