@@ -45,7 +45,8 @@ class SerialEvaluator:
         self.problem = problem
         self.chunk = chunk
         self.stop_requested = stop_requested or (lambda: False)
-        self.timing = RankTiming.zeros(1)
+        self._busy = 0.0
+        self._designs = 0
 
     def warm_up(self) -> float:
         """Compile or load the kernels; seconds taken."""
@@ -55,24 +56,27 @@ class SerialEvaluator:
 
     def analyse(self, designs: np.ndarray) -> Evaluation:
         """Evaluate in chunks; a stop request between chunks drops the generation."""
+        evaluate = self.problem.evaluate
+        self._designs += len(designs)
+        if len(designs) <= self.chunk:
+            t0 = time.perf_counter()
+            result = evaluate(designs)
+            self._busy += time.perf_counter() - t0
+            return result
         parts = []
-        for s in range(0, max(len(designs), 1), self.chunk):
+        for s in range(0, len(designs), self.chunk):
             if s and self.stop_requested():
                 raise Interrupted("stop requested during a generation")
             t0 = time.perf_counter()
-            parts.append(self.problem.evaluate(designs[s : s + self.chunk]))
-            self.timing.busy[0] += time.perf_counter() - t0
-        self.timing.designs[0] += len(designs)
+            parts.append(evaluate(designs[s : s + self.chunk]))
+            self._busy += time.perf_counter() - t0
         p = self.problem
-        return (
-            parts[0]
-            if len(parts) == 1
-            else Evaluation.concatenate(parts, p.n_constraints, p.n_peaks)
-        )
+        return Evaluation.concatenate(parts, p.n_constraints, p.n_peaks)
 
     def take_timing(self) -> RankTiming:
         """The timings accumulated since the last call, then reset."""
-        t, self.timing = self.timing, RankTiming.zeros(1)
+        t = RankTiming(np.array([self._busy]), np.zeros(1), np.zeros(1), np.array([self._designs]))
+        self._busy, self._designs = 0.0, 0
         return t
 
     def close(self) -> None:

@@ -48,6 +48,7 @@ _ROW = struct.Struct("<qq")  # population row: island, row
 _TIMING = struct.Struct("<qdq")  # timing row: row, master overhead, ranks
 _COMMIT = struct.Struct("<q")
 PICKLED, POPULATION, TIMING, COMMIT = range(4)
+_OK = b"ok"  # the answer to a message that went well; otherwise the pickled traceback
 _IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
 POSTMORTEM_SECONDS = 30  # the child's limit for closing a file whose feeder died
 
@@ -141,6 +142,7 @@ class WriterProcess:
         self._queue: list = []  # records not yet sent (they go with the next commit)
         self._queued = 0  # their bytes
         self._waiting = 0  # answers not yet read
+        self._inbox = bytearray()  # answer bytes read but not yet used
         self._closed = False
         self.path = None
 
@@ -173,13 +175,21 @@ class WriterProcess:
     def _answers(self, keep: int = 0) -> None:
         """Read answers until at most ``keep`` are outstanding; raise the child's error."""
         while self._waiting > keep:
-            answer = _read_frame(self._in)
-            if answer is None:
-                self._dead()
+            while (
+                len(self._inbox) < _FRAME.size
+                or len(self._inbox) < _FRAME.size + (_FRAME.unpack_from(self._inbox)[0])
+            ):
+                chunk = os.read(self._in, 1 << 16)  # usually every pending answer at once
+                if not chunk:
+                    self._dead()
+                self._inbox += chunk
+            n = _FRAME.size + _FRAME.unpack_from(self._inbox)[0]
+            answer, self._inbox = bytes(self._inbox[_FRAME.size : n]), self._inbox[n:]
             self._waiting -= 1
-            ok, payload = pickle.loads(answer)
-            if not ok:
-                raise RunLogError(f"writing the run log {self.path} failed:\n{payload}")
+            if answer != _OK:
+                raise RunLogError(
+                    f"writing the run log {self.path} failed:\n{pickle.loads(answer)}"
+                )
 
     def _dead(self):
         code = self._proc.poll()
@@ -314,7 +324,7 @@ def _serve(rfd: int, wfd: int) -> int:
             except BaseException:
                 if not failed:
                     error, failed = traceback.format_exc(), True
-        answer = pickle.dumps((error is None, error))
+        answer = _OK if error is None else pickle.dumps(error)
         _write_all(wfd, _FRAME.pack(len(answer)) + answer)
         error = None  # each failure is raised once, at the first answer after it
         if ops and ops[-1][0] == "close":
