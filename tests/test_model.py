@@ -142,6 +142,20 @@ def test_result_is_bitwise_independent_of_batch_and_position():
     assert np.array_equal(shuffled, batch[perm])
 
 
+@pytest.mark.parametrize("variant", ["active", "passive"])
+def test_narrow_tail_blocks_equal_wide_blocks_bitwise(variant):
+    # 1-4 designs run in the 4-lane block, 5-8 in the 8-lane one; batches of 9-12 end
+    # with a narrow tail: every design must come out the same as in a wide block
+    rng = np.random.default_rng(11)
+    _, full = _random_designs(rng, 24, variant)
+    ref, ok_ref = analyse_batch(full, WL, params.DT, 2000)
+    for n in range(1, 13):
+        for start in (0, 24 - n):
+            got, ok = analyse_batch(full[start : start + n], WL, params.DT, 2000)
+            assert np.array_equal(got, ref[start : start + n]), (n, start)
+            assert np.array_equal(ok, ok_ref[start : start + n])
+
+
 def test_diverging_design_is_flagged_not_nan():
     p = SuspensionProblem("active", bounds=None)
     X = np.array([TABLE2["run5"][0], TABLE2["run5"][0]], float)
@@ -182,3 +196,9 @@ def test_problem_api_names_and_bounds():
     assert p.names == ("k1", "c1", "k3", "c3", "k4", "c4") and p.n_var == 6
     with pytest.raises(ValueError, match="variant"):
         SuspensionProblem(variant="semi")
+
+
+def test_committed_block_module_is_what_the_generator_writes():
+    from distga.model import _codegen
+
+    assert _codegen.target().read_text() == _codegen.source()

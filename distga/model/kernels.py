@@ -27,8 +27,9 @@ Two integrators of the same classical RK4 scheme are here:
   ``y <- P y + G0 r(t) + G1 r(t + h/2) + G2 r(t + h)`` with
   ``P = I + H + H^2/2 + H^3/6 + H^4/24`` (``H = h A``),
   ``G0 = h/6 (I + H + H^2/2 + H^3/4) E``, ``G1 = h/6 (4 I + 2 H + H^2/2) E`` and
-  ``G2 = h/6 E``. Designs are processed in blocks of ``LANES`` with the design
-  index innermost so that the step vectorises; once both wheels have left the
+  ``G2 = h/6 E``. Designs are processed in blocks of ``LANES`` (a tail of at
+  most ``NARROW_LANES`` in a narrower block) with the design index innermost so
+  that the step vectorises; once both wheels have left the
   road profile the input terms are dropped. No ``fastmath``: every lane performs
   the same IEEE operations in the same order, so a design's result does not
   depend on the batch it is in or its position there.
@@ -40,7 +41,19 @@ import numpy as np
 from numba import njit
 
 from . import params as _p
-from ._block import LANES, ROW_G0, ROW_G1, ROW_P, ROW_PEAK, ROW_X, ROW_Y, ROWS, run_block
+from ._block import (
+    LANES,
+    NARROW_LANES,
+    ROW_G0,
+    ROW_G1,
+    ROW_P,
+    ROW_PEAK,
+    ROW_X,
+    ROW_Y,
+    ROWS,
+    run_block,
+    run_block_narrow,
+)
 
 NQ = 5
 NY = 10
@@ -258,8 +271,9 @@ def road_samples(wavelength, dt, n_steps):
 
 
 @njit(cache=True)
-def _fill_lane(x, dt, w, lane):
-    """Write design ``x``'s step matrices and seat parameters into lane ``lane`` of ``w``."""
+def _fill_lane(x, dt, w, lane, lanes):
+    """Write design ``x``'s step matrices and seat parameters into lane ``lane`` of the
+    ``lanes``-wide work array ``w``."""
     H = system_matrix(x) * dt
     eye = np.eye(NY)
     H2 = H @ H
@@ -270,13 +284,13 @@ def _fill_lane(x, dt, w, lane):
     S1 = (4.0 * eye + 2.0 * H + H2 / 2.0) * (dt / 6.0)
     for i in range(NY):
         for j in range(NY):
-            w[(ROW_P + i * NY + j) * LANES + lane] = Pm[i, j]
+            w[(ROW_P + i * NY + j) * lanes + lane] = Pm[i, j]
         # E has 1/mt in rows q3' (7) and q4' (8), channels rear (0) and front (1)
         for c in range(2):
-            w[(ROW_G0 + 2 * i + c) * LANES + lane] = S0[i, NQ + 2 + c] / _MT
-            w[(ROW_G1 + 2 * i + c) * LANES + lane] = S1[i, NQ + 2 + c] / _MT
-    w[ROW_X * LANES + lane] = x[0]
-    w[(ROW_X + 1) * LANES + lane] = x[1]
+            w[(ROW_G0 + 2 * i + c) * lanes + lane] = S0[i, NQ + 2 + c] / _MT
+            w[(ROW_G1 + 2 * i + c) * lanes + lane] = S1[i, NQ + 2 + c] / _MT
+    w[ROW_X * lanes + lane] = x[0]
+    w[(ROW_X + 1) * lanes + lane] = x[1]
 
 
 @njit(cache=True)
@@ -328,23 +342,32 @@ def analyse_batch_on(X, r0, rh, qs, n_forced, dt):
     if n == 0:
         return peaks, ok
     g2 = dt / 6.0 / _MT
-    w = np.zeros(ROWS * LANES)
-    for start in range(0, n, LANES):
-        for k in range(LANES):
+    wide = np.zeros(ROWS * LANES)
+    narrow = np.zeros(ROWS * NARROW_LANES)
+    start = 0
+    while start < n:
+        # a tail of at most NARROW_LANES designs runs in the narrow block
+        lanes = NARROW_LANES if n - start <= NARROW_LANES else LANES
+        w = narrow if lanes == NARROW_LANES else wide
+        for k in range(lanes):
             # pad the last block with copies of the last design
-            _fill_lane(X[min(start + k, n - 1)], dt, w, k)
+            _fill_lane(X[min(start + k, n - 1)], dt, w, k, lanes)
         for p in range(npro):
-            run_block(w, g2, r0[p], rh[p], qs[p], n_forced[p], n_steps)
-            for k in range(LANES):
+            if lanes == NARROW_LANES:
+                run_block_narrow(w, g2, r0[p], rh[p], qs[p], n_forced[p], n_steps)
+            else:
+                run_block(w, g2, r0[p], rh[p], qs[p], n_forced[p], n_steps)
+            for k in range(lanes):
                 d = start + k
                 if d >= n:
                     break
                 for c in range(NCHAN):
-                    v = w[(ROW_PEAK + c) * LANES + k]
+                    v = w[(ROW_PEAK + c) * lanes + k]
                     peaks[d, p, c] = v
                     if not v <= DIVERGENCE_LIMIT:
                         ok[d] = False
                 for i in range(NY):
-                    if not abs(w[(ROW_Y + i) * LANES + k]) <= DIVERGENCE_LIMIT:
+                    if not abs(w[(ROW_Y + i) * lanes + k]) <= DIVERGENCE_LIMIT:
                         ok[d] = False
+        start += lanes
     return peaks, ok
