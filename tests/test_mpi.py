@@ -93,6 +93,26 @@ else:
 """
 
 
+def test_costly_batches_with_the_masters_share_on_a_thread_change_nothing(tmp_path):
+    # a block of 8 designs at repeat 12 takes several ms: from the second generation on
+    # the master analyses its chunks on its helper thread while it serves the workers
+    costly = SMALL + ["--set", "problem.repeat=12", "--set", "ga.max_generations=5"]
+    costly += ["--set", 'cache.scope="none"', "--set", "ga.stop_share=1.0"]
+    hist = {}
+    for n in (None, 2, 3):
+        out = tmp_path / f"c{n}.h5"
+        r = run(["run", JOB, "--out", str(out), "--seed", "3"] + costly, n=n, timeout=240)
+        assert r.returncode == 0, r.stderr
+        hist[n] = _history(out)
+    for n in (2, 3):
+        h = hist[n]
+        for k in ("genomes", "objective", "constraints", "fitness", "best"):
+            assert np.array_equal(h[k], hist[None][k]), (n, k)
+        assert (h["rank_designs"].sum(axis=1) == 40).all()
+        assert (h["rank_designs"][1:, 0] > 0).all()  # the master kept its share
+        assert (h["rank_designs"][1:, 1:] > 0).all()
+
+
 @pytest.mark.parametrize("variant", ["active", "passive"])
 def test_serial_and_mpi_evaluation_agree_bitwise(variant):
     r = run_python(SERIAL_VS_MPI.format(variant=variant), 3)

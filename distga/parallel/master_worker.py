@@ -14,8 +14,11 @@ kernel's lane count: large chunks first for few messages, small ones last for
 an even finish). Each worker holds ``PREFETCH`` chunks, so it never waits for
 the master while the master analyses, and is topped up whenever a result comes
 back (to one chunk only near the end, so no worker is left holding a backlog);
-the master analyses one lane-block at a time itself whenever no result is
-waiting (``master_share > 0``). Chunks go to whoever is free, so a slow or
+the master analyses one lane-block at a time itself (``master_share > 0``). When a
+block takes a few milliseconds or more, the master's block runs on a helper thread
+(the kernel releases the GIL) while the master's own thread keeps answering the
+workers, so a worker never waits for the master to finish a block; cheaper blocks
+run on the master's thread, between probes. Chunks go to whoever is free, so a slow or
 oversubscribed rank simply takes fewer. ``chunking = "static"`` gives
 each rank one balanced slice instead (the master ``master_share`` of a
 worker's), the cheapest in messages when ranks are equal. Results are placed by
@@ -34,6 +37,7 @@ import time
 import traceback
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import wait
 
 import numpy as np
 from mpi4py import MPI
@@ -45,6 +49,9 @@ TAG_TASK, TAG_STOP, TAG_RESULT, TAG_ERROR = 11, 12, 13, 14
 LANES = 8
 SPIN_SECONDS = 0.002
 PREFETCH = 2
+# the master's chunks go to a helper thread when a block takes at least this long
+THREAD_SECONDS = 0.002
+THREAD_POLL_SECONDS = 2e-4  # how often the master looks for results meanwhile
 
 
 class RemoteError(RuntimeError):
@@ -74,6 +81,12 @@ def _poll(comm, source: int, tag: int, status, give_up: Callable[[], bool] | Non
             pause = min(1e-3, pause * 2 if pause else 2e-5)
             time.sleep(pause)
     return True
+
+
+def _timed_evaluate(problem: Problem, designs: np.ndarray) -> tuple[Evaluation, float]:
+    t0 = time.perf_counter()
+    ev = problem.evaluate(designs)
+    return ev, time.perf_counter() - t0
 
 
 def raise_remote(comm, status, tag: int) -> None:
@@ -124,6 +137,7 @@ class MasterWorkerEvaluator:
         # messages and waking the workers would cost more than they save
         self.min_parallel_seconds = min_parallel_seconds
         self._seconds_per_design: float | None = None
+        self._helper = None  # the thread that runs the master's chunks of costly batches
         self._closed = False
 
     def warm_up(self) -> float:
@@ -202,6 +216,33 @@ class MasterWorkerEvaluator:
             busy[0] += time.perf_counter() - t0
             counts[0] += c
 
+        # Costly batches: the master's own chunks run on a helper thread (the kernel
+        # releases the GIL), so this thread answers every worker at once instead of
+        # after its chunk; cheap ones stay on this thread (a hand-off costs ~0.1 ms).
+        threaded = self.n_ranks > 1 and not self._local_only and spd is not None
+        threaded = threaded and spd * LANES >= THREAD_SECONDS
+        running: list = []  # at most one (chunk, future) on the helper thread
+
+        def start(chunk: tuple[int, int]) -> None:
+            if not threaded:
+                local(chunk)
+                return
+            if self._helper is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._helper = ThreadPoolExecutor(1, thread_name_prefix="distga-master")
+            s, c = chunk
+            running.append(
+                (chunk, self._helper.submit(_timed_evaluate, self.problem, designs[s : s + c]))
+            )
+
+        def collect() -> None:
+            (s, c), future = running.pop()
+            ev, seconds = future.result()
+            rows[s : s + c] = _pack(ev)
+            busy[0] += seconds
+            counts[0] += c
+
         status = MPI.Status()
 
         def receive() -> int:
@@ -238,7 +279,7 @@ class MasterWorkerEvaluator:
                     if next_row < n:
                         send(w, take())
         dropping = False
-        while next_row < n or mine or any(outstanding.values()):
+        while next_row < n or mine or running or any(outstanding.values()):
             # twice: one probe can merely make MPI progress a message that the next sees
             if self.comm.Iprobe(
                 source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status
@@ -249,14 +290,22 @@ class MasterWorkerEvaluator:
                 while next_row < n and not dropping and len(outstanding[src]) < depth:
                     send(src, take())
                 continue
+            if running and running[0][1].done():
+                collect()
+                continue
             if not dropping and self.stop_requested():
                 dropping = True
                 next_row = n
                 mine.clear()
-            if mine:
-                local(mine.popleft())
-            elif next_row < n and (self.master_share > 0 or self.n_ranks == 1):
-                local(take(cap=LANES))
+            if not running:
+                if mine:
+                    start(mine.popleft())
+                    continue
+                if next_row < n and (self.master_share > 0 or self.n_ranks == 1):
+                    start(take(cap=LANES))
+                    continue
+            if running:
+                wait([running[0][1]], timeout=THREAD_POLL_SECONDS)
             elif any(outstanding.values()):
                 _poll(self.comm, MPI.ANY_SOURCE, MPI.ANY_TAG, status)
         if dropping:
@@ -273,6 +322,8 @@ class MasterWorkerEvaluator:
         if self._closed:
             return
         self._closed = True
+        if self._helper is not None:
+            self._helper.shutdown(wait=True)
         msg = np.array([float(exit_code)])
         for w in range(1, self.n_ranks):
             self.comm.Send(msg, dest=w, tag=TAG_STOP)
