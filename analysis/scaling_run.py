@@ -3,7 +3,12 @@
 Strong scaling keeps the job fixed; ``--weak`` multiplies the population by the
 number of ranks. Prints, per rank count, the run's wall time (generations only,
 without start-up and compilation), the speedup and efficiency against the
-smallest rank count, and the master's time outside analysis per generation.
+smallest rank count, the analysis seconds summed over ranks ("busy s"), the
+utilisation (busy over ranks x wall time: what the parallel layer loses to idle
+and messages) and the master's time outside analysis per generation. When busy
+grows with the rank count for the same analyses, the cores themselves got
+slower (shared caches, memory bandwidth, a virtual machine's siblings): the
+speedup then falls short of the utilisation by that factor.
 
     python analysis/scaling_run.py --job jobs/scaling-cost.toml --ranks 1 2 --out-dir runs/scaling
     python analysis/scaling_run.py ... --launcher "srun -n {n}"          # on a cluster
@@ -110,7 +115,7 @@ def main(argv=None) -> int:
     t0 = rows[0]["seconds"] * (rows[0]["ranks"] if not args.weak else 1)
     print(
         f"{'ranks':>5} {'pop':>6} {'analyses':>9} {'seconds':>9} {'speedup':>8} "
-        f"{'eff.':>6} {'master us/gen':>14}"
+        f"{'eff.':>6} {'busy s':>8} {'util.':>6} {'master us/gen':>14}"
     )
     for row in rows:
         if args.weak:
@@ -120,9 +125,12 @@ def main(argv=None) -> int:
             sp = rows[0]["seconds"] / row["seconds"] * rows[0]["ranks"]
             eff = sp / row["ranks"]
         row.update(speedup=sp, efficiency=eff)
+        busy = sum(row["busy"])
+        row["utilisation"] = busy / (row["ranks"] * row["seconds"])
         print(
             f"{row['ranks']:5d} {row['population']:6d} {row['analyses']:9d} "
-            f"{row['seconds']:9.3f} {sp:8.2f} {eff:6.2f} {row['master_overhead_us']:14.0f}"
+            f"{row['seconds']:9.3f} {sp:8.2f} {eff:6.2f} {busy:8.3f} {row['utilisation']:6.2f} "
+            f"{row['master_overhead_us']:14.0f}"
         )
     (args.out_dir / f"{label}-summary.json").write_text(json.dumps(rows, indent=1))
     del t0

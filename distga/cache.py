@@ -197,6 +197,20 @@ class FitnessCache:
         K.put_rows(self._store, base, kept.objective, kept.constraints, kept.peaks, kept.diverged)
 
 
+def warm_up(n_constraints: int, n_peaks: int, genome_length: int) -> None:
+    """Compile or load the cache's loops (a throwaway cache of two designs)."""
+    cache = FitnessCache("generation", n_constraints, n_peaks)
+    genomes = np.zeros((2, genome_length), np.uint8)
+    genomes[1, 0] = 1
+    e = Evaluation(
+        np.ones(2), np.zeros((2, n_constraints)), np.zeros((2, n_peaks)), np.zeros(2, bool)
+    )
+    cache.add_generation(genomes, e)
+    cache.get(genomes)
+    keys, rows = K.new_table(2)
+    K.rehash(keys, rows, 4)  # what a growing table calls
+
+
 class CachedEvaluation:
     """``evaluate(genomes, designs)`` for the GA: deduplicate, look up, analyse the rest.
 

@@ -18,9 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from .cache import CachedEvaluation, FitnessCache
+from .cache import warm_up as cache_warm_up
 from .config import Job, job_from_text
 from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
+from .ga.engine import warm_up as ga_warm_up
 from .problems import Evaluation, make_problem
 from .runlog import RunReader, WriterProcess, repair
 
@@ -220,6 +222,10 @@ class Runner:
         self.best = None
         last = None
         compile_seconds = self.evaluator.warm_up()
+        t0 = time.perf_counter()  # the GA's and the cache's compiled loops, too
+        ga_warm_up(self.config, self.encoding, self.fitness_config)
+        cache_warm_up(self.problem.n_constraints, self.problem.n_peaks, self.encoding.length)
+        compile_seconds += time.perf_counter() - t0
         if resume:
             with RunReader(self.out) as reader:
                 fresh = reader.generations == 0

@@ -173,6 +173,21 @@ def assess(
     )
 
 
+def warm_up(config: GAConfig, encoding: Encoding, fitness_config: FitnessConfig) -> None:
+    """Compile or load the GA's compiled loops (a throwaway generation of 4 designs)."""
+
+    class _Evaluation:  # the fields ``assess`` reads
+        objective, constraints, diverged = np.ones(4), np.zeros((4, 1)), np.zeros(4, bool)
+
+        def know_feasible(self, feasible):
+            pass
+
+    rng = np.random.default_rng(0)
+    small = GAConfig(population=4, selection=config.selection, tournament_size=1)
+    g = assess(1, encoding.random(rng, 4), encoding, _Evaluation(), small, fitness_config)
+    breed(g.genomes, g.fitness, rng, small)
+
+
 def evolve(
     config: GAConfig,
     encoding: Encoding,

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cache import CachedEvaluation, FitnessCache
+from ..cache import warm_up as cache_warm_up
 from ..config import Job
 from ..driver import (
     RunResult,
@@ -43,6 +44,7 @@ from ..driver import (
     versions,
 )
 from ..ga import Encoding, Generation, assess, breed
+from ..ga.engine import warm_up as ga_warm_up
 from ..problems import make_problem
 from ..runlog import RunReader, WriterProcess, repair
 from .migration import migrate, topology_edges
@@ -175,6 +177,10 @@ class IslandRunner:
     def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rngs, mig_rng = island_streams(self.job.seed, self.k)
         compile_seconds = self.router.warm_up()
+        t0 = time.perf_counter()  # the GA's and the cache's compiled loops, too
+        ga_warm_up(self.config, self.encoding, self.fitness_config)
+        cache_warm_up(self.problem.n_constraints, self.problem.n_peaks, self.encoding.length)
+        compile_seconds += time.perf_counter() - t0
         gens: list[Generation] | None = None
         done = [None] * self.k  # generation at which each island met its stop rule
         g = 0
