@@ -18,9 +18,10 @@ from pathlib import Path
 
 from .config import JobError, job_from_text, load_job
 from .driver import EXIT_INTERRUPTED, Runner, summary_lines
-from .runlog import RunLogError, RunReader
+from .runlog import RunLogError, RunReader, writer_state
 
 EXIT_USAGE = 2
+WRITER_WAIT_SECONDS = 10.0  # how long a resume waits for a dying writer to close the log
 
 
 class UsageError(Exception):
@@ -119,9 +120,12 @@ def prepare_run(args) -> tuple:
     if args.command == "resume":
         out = Path(args.run)
         _check_out(out, True, False)
+        _wait_for_writer(out)
         return _resume_job(out, None, [], None), out, True
     out = Path(args.out)
     _check_out(out, args.resume, args.overwrite)
+    if args.resume:
+        _wait_for_writer(out)
     if args.resume:
         return _resume_job(out, args.job, args.overrides, args.seed), out, True
     try:
@@ -198,8 +202,12 @@ def cmd_info(args) -> int:
                 )
                 wall = float(r.dataset(0, "wall_time").sum())
                 status = r.status
-                if status == "running" and not _writer_alive(Path(path)):
-                    status = "running (no writer: killed? resume it)"
+                if status == "running":
+                    state = writer_state(str(r.attrs.get("writer", "")))
+                    if state == "gone":
+                        status = "running (no writer: killed? resume it)"
+                    elif state == "elsewhere":
+                        status = f"running (written on {r.attrs['writer'].rpartition(':')[0]})"
                 print(
                     f"{path}: seed {r.attrs['seed']}, {r.attrs['n_ranks']} rank(s), "
                     f"{r.n_islands} population(s), MPI {r.attrs.get('mpi_library', '?')}"
@@ -228,20 +236,21 @@ def _launcher_rank() -> int:
     return 0
 
 
-def _writer_alive(path: Path) -> bool:
-    """True if some process holds the HDF5 writer's lock on ``path``."""
-    import fcntl
-
+def _wait_for_writer(path: Path) -> None:
+    """Wait for a writer process still closing ``path``; refuse one that keeps writing."""
     try:
-        with open(path, "rb") as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            except OSError:
-                return True
-            fcntl.flock(fh, fcntl.LOCK_UN)
-            return False
-    except OSError:
-        return False
+        with RunReader(path) as r:
+            identity = str(r.attrs.get("writer", ""))
+    except RunLogError:
+        return  # _resume_job reports what is wrong with the file
+    deadline = time.monotonic() + WRITER_WAIT_SECONDS
+    while writer_state(identity) == "alive":
+        if time.monotonic() > deadline:
+            raise UsageError(
+                f"--out {path}: its writer (process {identity}) is still running; "
+                "a run in progress cannot be resumed"
+            )
+        time.sleep(0.05)
 
 
 def main(argv: list[str] | None = None) -> int:

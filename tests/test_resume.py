@@ -197,3 +197,30 @@ def test_second_ctrl_c_ends_at_once_and_the_file_stays_readable(tmp_path):
     with RunReader(out) as r:  # every committed generation is there
         g = r.generations
         assert g >= 1 and len(r.population()["genomes"]) == g
+
+
+def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(tmp_path, monkeypatch, capsys):
+    import distga.cli as cli
+
+    out = tmp_path / "live.h5"
+    p = _spawn(["run", JOB, "--out", str(out), *SLOW, "--set", "problem.repeat=100"])
+    try:
+        _wait_generations(out, 1, p)
+        assert main(["info", str(out)]) == 0
+        assert "status running," in capsys.readouterr().out  # a live writer: no "killed?"
+        monkeypatch.setattr(cli, "WRITER_WAIT_SECONDS", 0.5)
+        assert main(["resume", str(out)]) == 2
+        assert "still running" in capsys.readouterr().err
+        with RunReader(out) as r:
+            writer_pid = int(r.attrs["writer"].rpartition(":")[2])
+        os.kill(writer_pid, signal.SIGKILL)  # the writer first: nobody closes the log
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.communicate(timeout=30)
+    with RunReader(out) as r:
+        assert r.status == "running" and r.generations >= 1
+    assert main(["info", str(out)]) == 0
+    assert "no writer: killed? resume it" in capsys.readouterr().out
+    assert main(["resume", str(out), "--quiet"]) == 0
+    with RunReader(out) as r:
+        assert r.status in ("converged", "max_generations")

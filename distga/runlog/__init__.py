@@ -14,7 +14,7 @@ from .hdf5 import (
     library_versions,
     repair,
 )
-from .service import WriterProcess
+from .service import WriterProcess, writer_state
 
 __all__ = [
     "FORMAT",
@@ -26,4 +26,5 @@ __all__ = [
     "library_versions",
     "repair",
     "WriterProcess",
+    "writer_state",
 ]

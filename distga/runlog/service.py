@@ -30,6 +30,7 @@ import atexit
 import os
 import pickle
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -94,6 +95,25 @@ def _records(frame: bytes):
         at += _RECORD.size
         yield code, view[at : at + n]
         at += n
+
+
+def writer_identity() -> str:
+    """``host:pid`` of this writer process (root attribute ``writer`` of the log)."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def writer_state(identity: str) -> str:
+    """``alive``, ``gone`` or ``elsewhere`` (another host) for a ``writer`` attribute."""
+    host, _, pid = identity.rpartition(":")
+    if not pid.isdigit():
+        return "gone"
+    if host != socket.gethostname():
+        return "elsewhere"
+    try:  # the pid, and still our writer (pids are reused)
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return "alive" if b"distga.runlog" in fh.read() else "gone"
+    except OSError:
+        return "gone"
 
 
 _exiting: list[subprocess.Popen] = []  # closed writers, reaped at the next start or at exit
@@ -309,8 +329,10 @@ def _serve(rfd: int, wfd: int) -> int:
             try:
                 if op == "create":
                     writer = RunWriter(*args, **kwargs)
+                    writer.set_attr("writer", writer_identity())
                 elif op == "reopen":
                     writer = RunWriter.reopen(*args)
+                    writer.set_attr("writer", writer_identity())
                 elif op == "set_status":
                     closing = i + 1 < len(ops) and ops[i + 1][0] == "close"
                     writer.set_status(*args, flush=not closing)  # close flushes anyway
