@@ -248,3 +248,16 @@ def test_odd_population_runs_the_unpaired_parent_is_copied(tmp_path):
     )
     with RunReader(out) as r:
         assert r.population()["genomes"].shape[1] == 21
+
+
+@pytest.mark.parametrize("fraction", [0.2, 0.45, 0.7, 0.95])
+def test_a_truncated_run_log_is_an_error_not_a_hang(tmp_path, capsys, fraction):
+    ok = tmp_path / "ok.h5"
+    assert main(["run", ACTIVE, "--out", str(ok), *QUICK]) == 0
+    data = ok.read_bytes()
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(data[: int(len(data) * fraction)])
+    capsys.readouterr()
+    assert main(["info", str(cut)]) == 2
+    err = capsys.readouterr().err
+    assert "truncated" in err and err.count("\n") == 1

@@ -168,12 +168,15 @@ class RunWriter:
         self.generations = 0
 
     @classmethod
-    def reopen(cls, path: str | os.PathLike) -> RunWriter:
-        """Open an existing, cleanly closed run log to append to it."""
+    def reopen(cls, path: str | os.PathLike, attrs: dict | None = None) -> RunWriter:
+        """Open an existing, cleanly closed run log to append to it; ``attrs`` are set
+        before the switch to SWMR mode (which allows no new attributes)."""
         self = cls.__new__(cls)
         self.path = Path(path)
         self.f = h5py.File(self.path, "r+", libver="latest")
         self.generations = int(self.f.attrs["generations"])
+        for k, v in (attrs or {}).items():
+            self.f.attrs[k] = v
         self._bind()
         self.f.swmr_mode = True
         return self
@@ -361,6 +364,12 @@ def _open_read(path) -> h5py.File:
         raise RunLogError(f"{p}: no such file")
     if not h5py.is_hdf5(p):
         raise RunLogError(f"{p}: not an HDF5 file (or truncated)")
+    try:  # a plain open checks the file's end; a SWMR open would not (and may hang)
+        h5py.File(p, "r", locking=False).close()
+    except OSError as e:
+        if "truncated" in str(e):
+            raise RunLogError(f"{p}: truncated HDF5 file ({e})") from None
+        # else marked open for writing: a live writer, or a killed one; read it as SWMR
     try:
         f = h5py.File(p, "r", swmr=True, locking=False)
     except (OSError, RuntimeError, ValueError) as e:

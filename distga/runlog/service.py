@@ -328,11 +328,10 @@ def _serve(rfd: int, wfd: int) -> int:
                 continue
             try:
                 if op == "create":
-                    writer = RunWriter(*args, **kwargs)
-                    writer.set_attr("writer", writer_identity())
+                    path, attrs = args
+                    writer = RunWriter(path, {**attrs, "writer": writer_identity()}, **kwargs)
                 elif op == "reopen":
-                    writer = RunWriter.reopen(*args)
-                    writer.set_attr("writer", writer_identity())
+                    writer = RunWriter.reopen(*args, attrs={"writer": writer_identity()})
                 elif op == "set_status":
                     closing = i + 1 < len(ops) and ops[i + 1][0] == "close"
                     writer.set_status(*args, flush=not closing)  # close flushes anyway
