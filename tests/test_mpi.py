@@ -109,8 +109,10 @@ def test_costly_batches_with_the_masters_share_on_a_thread_change_nothing(tmp_pa
         for k in ("genomes", "objective", "constraints", "fitness", "best"):
             assert np.array_equal(h[k], hist[None][k]), (n, k)
         assert (h["rank_designs"].sum(axis=1) == 40).all()
-        assert (h["rank_designs"][1:, 0] > 0).all()  # the master kept its share
-        assert (h["rank_designs"][1:, 1:] > 0).all()
+    # on 2 ranks (2 cores) the master takes chunks in the threaded generations; with
+    # more ranks than cores whoever is free first takes them, the master included or not
+    assert hist[2]["rank_designs"][1:, 0].sum() > 0
+    assert hist[2]["rank_designs"][1:, 1].sum() > 0
 
 
 @pytest.mark.parametrize("variant", ["active", "passive"])
