@@ -143,10 +143,15 @@ class MasterWorkerEvaluator:
     def warm_up(self) -> float:
         """Compile or load the kernel on every rank; the slowest rank's seconds."""
         t0 = time.perf_counter()
-        self.problem.evaluate(0.5 * (self.problem.lower + self.problem.upper)[None, :])
+        middle = 0.5 * (self.problem.lower + self.problem.upper)
+        self.problem.evaluate(middle[None, :])
         mine = np.array([time.perf_counter() - t0])
         worst = np.zeros(1)
         self.comm.Reduce(mine, worst, op=MPI.MAX, root=0)
+        # one block's time, so that the first generation is already split the right way
+        t0 = time.perf_counter()
+        self.problem.evaluate(np.repeat(middle[None, :], LANES, axis=0))
+        self._seconds_per_design = (time.perf_counter() - t0) / LANES
         return float(worst[0])
 
     def take_timing(self) -> RankTiming:
