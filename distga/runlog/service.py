@@ -5,6 +5,8 @@ the ``RunWriter``; the child does all the HDF5 work, so none of it holds the
 GA's interpreter lock or its core, and a run log outlives the process that
 feeds it:
 
+* the child runs at a lower priority (``NICENESS``): on a machine whose cores are all
+  analysing, it writes in the gaps instead of taking a rank's time;
 * the child starts in a session of its own and ignores the signals a terminal,
   a scheduler or an MPI launcher sends (SIGINT, SIGTERM, SIGUSR1, SIGUSR2,
   SIGHUP); it stops when it is told to close, or when its input ends;
@@ -51,6 +53,7 @@ _COMMIT = struct.Struct("<q")
 PICKLED, POPULATION, TIMING, COMMIT = range(4)
 _OK = b"ok"  # the answer to a message that went well; otherwise the pickled traceback
 _IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
+NICENESS = 5  # the writer yields the cores to busy ranks; it needs about 2 % of one
 POSTMORTEM_SECONDS = 30  # the child's limit for closing a file whose feeder died
 
 
@@ -314,6 +317,10 @@ def _serve(rfd: int, wfd: int) -> int:
 
     for name in _IGNORED:
         signal.signal(getattr(signal, name), signal.SIG_IGN)
+    try:  # the log can wait a little; the ranks' analyses should not
+        os.nice(NICENESS)
+    except OSError:
+        pass
     writer = None
     error = None  # the first failure's traceback, until it is answered
     failed = False  # after a failure only set_status and close are still tried
