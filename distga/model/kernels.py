@@ -332,7 +332,7 @@ def analyse_batch(X, wavelengths, dt, n_steps):
 def analyse_batch_on(X, r0, rh, qs, n_forced, dt):
     """``analyse_batch`` on a precomputed ``road_table`` (the fast path for repeated calls).
 
-    Releases the GIL, so the run log can be written by another thread meanwhile.
+    Releases the GIL, so another thread (the MPI master's) can run meanwhile.
     """
     n = X.shape[0]
     npro = r0.shape[0]
