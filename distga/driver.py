@@ -208,24 +208,13 @@ class Runner:
 
     # -- the loop ----------------------------------------------------------
     def run(self, resume: bool = False) -> RunResult:
-        writer = WriterProcess()  # started first: its imports overlap the warm-up
-        try:
-            result = self._run(writer, resume)
-        except BaseException:
-            writer.abandon()
-            raise
-        writer.close()
-        return result
+        return with_writer(lambda writer: self._run(writer, resume))
 
     def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rng = np.random.default_rng(self.job.seed)
         self.best = None
         last = None
-        compile_seconds = self.evaluator.warm_up()
-        t0 = time.perf_counter()  # the GA's and the cache's compiled loops, too
-        ga_warm_up(self.config, self.encoding, self.fitness_config)
-        cache_warm_up(self.problem.n_constraints, self.problem.n_peaks, self.encoding.length)
-        compile_seconds += time.perf_counter() - t0
+        compile_seconds = self.evaluator.warm_up() + warm_up_loops(self)
         if resume:
             with RunReader(self.out) as reader:
                 fresh = reader.generations == 0
@@ -349,6 +338,28 @@ class Runner:
                     d = r.population(isl)
                     for i in range(r.generations):
                         self.cache.add_generation(d["genomes"][i], _evaluation(d, i))
+
+
+def with_writer(body: Callable[[WriterProcess], RunResult]) -> RunResult:
+    """``body(writer)`` with a run log writer process, closed after it (on an error the
+    child closes the file itself, status ``failed`` unless one was set)."""
+    writer = WriterProcess()  # started first: its imports overlap the warm-up
+    try:
+        result = body(writer)
+    except BaseException:
+        writer.abandon()
+        raise
+    writer.close()
+    return result
+
+
+def warm_up_loops(runner) -> float:
+    """Compile or load the GA's and the cache's loops for ``runner``'s job; seconds taken."""
+    t0 = time.perf_counter()
+    ga_warm_up(runner.config, runner.encoding, runner.fitness_config)
+    p = runner.problem
+    cache_warm_up(p.n_constraints, p.n_peaks, runner.encoding.length)
+    return time.perf_counter() - t0
 
 
 def restore_population(

@@ -103,21 +103,8 @@ def share_of(genomes, row):
 
 @njit(cache=True)
 def cross_and_mutate(parents, cross_draws, probability, cuts, flips, rate):
-    """``apply_mutation(apply_crossover(parents, cross_draws < probability, cuts), flips, rate)``
-    in one pass over the children."""
-    n, length = parents.shape
-    children = parents.copy()
-    for p in range(cross_draws.shape[0]):
-        if cross_draws[p] < probability:
-            a, b = 2 * p, 2 * p + 1
-            for s in range(cuts[p], length):
-                children[a, s] = parents[b, s]
-                children[b, s] = parents[a, s]
-    for i in range(n):
-        for s in range(length):
-            if flips[i, s] < rate:
-                children[i, s] ^= 1
-    return children
+    """One-point crossover of consecutive pairs, then bit-flip mutation of the children."""
+    return apply_mutation(apply_crossover(parents, cross_draws < probability, cuts), flips, rate)
 
 
 @njit(cache=True)

@@ -30,7 +30,6 @@ from pathlib import Path
 import numpy as np
 
 from ..cache import CachedEvaluation, FitnessCache
-from ..cache import warm_up as cache_warm_up
 from ..config import Job
 from ..driver import (
     RunResult,
@@ -42,9 +41,10 @@ from ..driver import (
     restore_population,
     summary_lines,
     versions,
+    warm_up_loops,
+    with_writer,
 )
 from ..ga import Encoding, Generation, assess, breed
-from ..ga.engine import warm_up as ga_warm_up
 from ..problems import make_problem
 from ..runlog import RunReader, WriterProcess, repair
 from .migration import migrate, topology_edges
@@ -165,22 +165,11 @@ class IslandRunner:
         return gens, done
 
     def run(self, resume: bool = False) -> RunResult:
-        writer = WriterProcess()  # started first: its imports overlap the warm-up
-        try:
-            result = self._run(writer, resume)
-        except BaseException:
-            writer.abandon()
-            raise
-        writer.close()
-        return result
+        return with_writer(lambda writer: self._run(writer, resume))
 
     def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rngs, mig_rng = island_streams(self.job.seed, self.k)
-        compile_seconds = self.router.warm_up()
-        t0 = time.perf_counter()  # the GA's and the cache's compiled loops, too
-        ga_warm_up(self.config, self.encoding, self.fitness_config)
-        cache_warm_up(self.problem.n_constraints, self.problem.n_peaks, self.encoding.length)
-        compile_seconds += time.perf_counter() - t0
+        compile_seconds = self.router.warm_up() + warm_up_loops(self)
         gens: list[Generation] | None = None
         done = [None] * self.k  # generation at which each island met its stop rule
         g = 0
