@@ -202,3 +202,20 @@ def test_committed_block_module_is_what_the_generator_writes():
     from distga.model import _codegen
 
     assert _codegen.target().read_text() == _codegen.source()
+
+
+@pytest.mark.parametrize("variant", ["active", "passive"])
+def test_the_parts_of_an_analysis_combine_to_it_bitwise(variant):
+    p = SuspensionProblem(variant, repeat=2)
+    rng = np.random.default_rng(5)
+    X = p.lower + (p.upper - p.lower) * rng.random((13, p.n_var))
+    X[4, 0] = 1e9  # a diverging design too
+    whole = p.evaluate(X)
+    parts = [p.evaluate_part(X, k) for k in range(p.n_parts)]
+    assert p.n_parts == 2 and parts[0].shape == (13, 7)
+    got = p.combine(parts)
+    for k in ("objective", "constraints", "peaks", "diverged"):
+        assert np.array_equal(getattr(got, k), getattr(whole, k)), k
+    assert whole.diverged[4] and got.diverged[4]
+    with pytest.raises(ValueError, match="part"):
+        p.evaluate_part(X, 2)

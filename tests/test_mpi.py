@@ -86,6 +86,8 @@ if comm.rank == 0:
         assert np.array_equal(a.constraints, b.constraints), chunking
         assert np.array_equal(a.peaks, b.peaks) and np.array_equal(a.diverged, b.diverged)
         assert ev.timing.designs.sum() == 157 and ev.timing.designs[1:].sum() > 0
+        # the dynamic hand-out splits the last chunk by road profile: still bitwise equal
+        assert (ev.split_chunks > 0) == (chunking == "dynamic"), (chunking, ev.split_chunks)
     ev.close(0)
     print("AGREE")
 else:

@@ -2,9 +2,11 @@
 
 Protocol (all messages float64 arrays except errors):
 
-* task, master -> worker, tag TASK: ``[start, count, designs (count x n_var) ...]``
-* result, worker -> master, tag RESULT: ``[start, count, busy_s, comm_s, rows ...]``
-  with one row ``(objective, g_1..g_m, peak_1..peak_p, diverged)`` per design
+* task, master -> worker, tag TASK: ``[start, count, part, designs (count x n_var) ...]``
+  (``part`` -1: the whole analysis; else one part of it, see below)
+* result, worker -> master, tag RESULT: ``[start, count, busy_s, comm_s, part, rows ...]``
+  with one row ``(objective, g_1..g_m, peak_1..peak_p, diverged)`` per design, or for a
+  part the rows of ``problem.evaluate_part``
 * stop, master -> worker, tag STOP: ``[exit_code]``
 * error, worker -> master, tag ERROR: the traceback as UTF-8 bytes (uint8)
 
@@ -19,7 +21,10 @@ block takes a few milliseconds or more, the master's block runs on a helper thre
 (the kernel releases the GIL) while the master's own thread keeps answering the
 workers, so a worker never waits for the master to finish a block; cheaper blocks
 run on the master's thread, between probes. Chunks go to whoever is free, so a slow or
-oversubscribed rank simply takes fewer. ``chunking = "static"`` gives
+oversubscribed rank simply takes fewer. A problem whose analysis falls into
+independent parts (``n_parts``, ``evaluate_part``, ``combine``: the suspension's two
+road profiles) has the generation's last chunk handed out one part a task, so the end
+of a generation waits for half a block instead of a whole one. ``chunking = "static"`` gives
 each rank one balanced slice instead (the master ``master_share`` of a
 worker's), the cheapest in messages when ranks are equal. Results are placed by
 index and the kernel's result does not depend on its batch, so any split gives
@@ -83,10 +88,17 @@ def _poll(comm, source: int, tag: int, status, give_up: Callable[[], bool] | Non
     return True
 
 
-def _timed_evaluate(problem: Problem, designs: np.ndarray) -> tuple[Evaluation, float]:
+def _analyse_task(problem: Problem, designs: np.ndarray, part: int) -> np.ndarray:
+    """A task's result rows: the packed evaluation, or the rows of one part."""
+    if part < 0:
+        return _pack(problem.evaluate(designs))
+    return problem.evaluate_part(designs, part)
+
+
+def _timed_task(problem: Problem, designs: np.ndarray, part: int) -> tuple[np.ndarray, float]:
     t0 = time.perf_counter()
-    ev = problem.evaluate(designs)
-    return ev, time.perf_counter() - t0
+    result = _analyse_task(problem, designs, part)
+    return result, time.perf_counter() - t0
 
 
 def raise_remote(comm, status, tag: int) -> None:
@@ -133,6 +145,7 @@ class MasterWorkerEvaluator:
         self._m, self._p = problem.n_constraints, problem.n_peaks
         self._width = 1 + self._m + self._p + 1
         self.sent = 0  # designs sent to workers, over the run
+        self.split_chunks = 0  # last chunks handed out one part a task, over the run
         # a batch whose analyses would take less than this runs on the master alone:
         # messages and waking the workers would cost more than they save
         self.min_parallel_seconds = min_parallel_seconds
@@ -196,30 +209,59 @@ class MasterWorkerEvaluator:
         else:
             self._local_only = False
 
-        def take(cap: int | None = None) -> tuple[int, int]:
+        parts = getattr(self.problem, "n_parts", 1)
+        split = parts > 1 and self.n_ranks > 1 and not static
+        pending: deque = deque()  # the last chunk's part tasks not yet handed out
+        partials: dict[int, dict[int, np.ndarray]] = {}  # start -> part -> rows
+
+        def take(cap: int | None = None) -> tuple[int, int, int]:
             nonlocal next_row
+            if pending:
+                return pending.popleft()
             c = self._guided(n - next_row, cap)
-            chunk = (next_row, c)
+            if split and n - next_row <= LANES:  # the last chunk: one task a part
+                c = n - next_row
+                self.split_chunks += 1
+                pending.extend((next_row, c, part) for part in range(1, parts))
+                chunk = (next_row, c, 0)
+            else:
+                chunk = (next_row, c, -1)
             next_row += c
             return chunk
 
-        def send(worker: int, chunk: tuple[int, int]) -> None:
-            s, c = chunk
-            msg = np.empty(2 + c * designs.shape[1])
-            msg[0], msg[1] = s, c
-            msg[2:] = designs[s : s + c].ravel()
+        def share(c: int, part: int) -> int:
+            """The designs a part task counts for (the parts of c designs add up to c)."""
+            return c if part < 0 else c * (part + 1) // parts - c * part // parts
+
+        def place(s: int, c: int, part: int, result: np.ndarray) -> None:
+            if part < 0:
+                rows[s : s + c] = result
+                return
+            got = partials.setdefault(s, {})
+            got[part] = result
+            if len(got) == parts:
+                del partials[s]
+                ev = self.problem.combine([got[k] for k in range(parts)])
+                rows[s : s + c] = _pack(ev)
+
+        def send(worker: int, chunk: tuple[int, int, int]) -> None:
+            s, c, part = chunk
+            msg = np.empty(3 + c * designs.shape[1])
+            msg[0], msg[1], msg[2] = s, c, part
+            msg[3:] = designs[s : s + c].ravel()
             t0 = time.perf_counter()
             self.comm.Send(msg, dest=worker, tag=TAG_TASK)
             comm_s[0] += time.perf_counter() - t0
             outstanding[worker].append(chunk)
-            self.sent += c
+            self.sent += share(c, part)
 
-        def local(chunk: tuple[int, int]) -> None:
-            s, c = chunk
+        def local(chunk: tuple[int, int, int]) -> None:
+            s, c, part = chunk
             t0 = time.perf_counter()
-            rows[s : s + c] = _pack(self.problem.evaluate(designs[s : s + c]))
+            result = _analyse_task(self.problem, designs[s : s + c], part)
             busy[0] += time.perf_counter() - t0
-            counts[0] += c
+            place(s, c, part, result)
+            counts[0] += share(c, part)
 
         # Costly batches: the master's own chunks run on a helper thread (the kernel
         # releases the GIL), so this thread answers every worker at once instead of
@@ -236,17 +278,16 @@ class MasterWorkerEvaluator:
                 from concurrent.futures import ThreadPoolExecutor
 
                 self._helper = ThreadPoolExecutor(1, thread_name_prefix="distga-master")
-            s, c = chunk
-            running.append(
-                (chunk, self._helper.submit(_timed_evaluate, self.problem, designs[s : s + c]))
-            )
+            s, c, part = chunk
+            future = self._helper.submit(_timed_task, self.problem, designs[s : s + c], part)
+            running.append((chunk, future))
 
         def collect() -> None:
-            (s, c), future = running.pop()
-            ev, seconds = future.result()
-            rows[s : s + c] = _pack(ev)
+            (s, c, part), future = running.pop()
+            result, seconds = future.result()
             busy[0] += seconds
-            counts[0] += c
+            place(s, c, part, result)
+            counts[0] += share(c, part)
 
         status = MPI.Status()
 
@@ -257,11 +298,11 @@ class MasterWorkerEvaluator:
                 raise_remote(self.comm, status, TAG_ERROR)
             buf = np.empty(status.Get_count(MPI.DOUBLE))
             self.comm.Recv(buf, source=src, tag=TAG_RESULT)
-            s, c = int(buf[0]), int(buf[1])
+            s, c, part = int(buf[0]), int(buf[1]), int(buf[4])
             busy[src] += buf[2]
             comm_s[src] += buf[3]
-            counts[src] += c
-            rows[s : s + c] = buf[4:].reshape(c, self._width)
+            counts[src] += share(c, part)
+            place(s, c, part, buf[5:].reshape(c, -1))
             outstanding[src].popleft()
             comm_s[0] += time.perf_counter() - t0
             return src
@@ -273,18 +314,18 @@ class MasterWorkerEvaluator:
                 else [(0, n)] + [(n, 0)] * (self.n_ranks - 1)
             )
             if parts[0][1]:
-                mine.append(parts[0])
+                mine.append((*parts[0], -1))
             for w in range(1, self.n_ranks):
                 if parts[w][1]:
-                    send(w, parts[w])
+                    send(w, (*parts[w], -1))
             next_row = n
         else:
             for _ in range(PREFETCH):  # each worker holds a spare chunk while it works
                 for w in range(1, self.n_ranks):
-                    if next_row < n:
+                    if next_row < n or pending:
                         send(w, take())
         dropping = False
-        while next_row < n or mine or running or any(outstanding.values()):
+        while next_row < n or pending or mine or running or any(outstanding.values()):
             # twice: one probe can merely make MPI progress a message that the next sees
             if self.comm.Iprobe(
                 source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status
@@ -292,7 +333,7 @@ class MasterWorkerEvaluator:
                 src = receive()
                 # top the worker up; near the end one chunk each, for an even finish
                 depth = PREFETCH if n - next_row > 2 * LANES * self.n_ranks else 1
-                while next_row < n and not dropping and len(outstanding[src]) < depth:
+                while (next_row < n or pending) and not dropping and len(outstanding[src]) < depth:
                     send(src, take())
                 continue
             if running and running[0][1].done():
@@ -302,11 +343,12 @@ class MasterWorkerEvaluator:
                 dropping = True
                 next_row = n
                 mine.clear()
+                pending.clear()
             if not running:
                 if mine:
                     start(mine.popleft())
                     continue
-                if next_row < n and (self.master_share > 0 or self.n_ranks == 1):
+                if (next_row < n or pending) and (self.master_share > 0 or self.n_ranks == 1):
                     start(take(cap=LANES))
                     continue
             if running:
@@ -358,16 +400,16 @@ def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) ->
         comm_s += time.perf_counter() - t0
         if tag == TAG_STOP:
             return int(buf[0])
-        s, c = int(buf[0]), int(buf[1])
+        s, c, part = int(buf[0]), int(buf[1]), int(buf[2])
         try:
             if fault is not None:
                 fault(tasks)
             t1 = time.perf_counter()
-            ev = problem.evaluate(buf[2:].reshape(c, n_var))
+            result = _analyse_task(problem, buf[3:].reshape(c, n_var), part)
             busy = time.perf_counter() - t1
-            out = np.empty(4 + c * (1 + problem.n_constraints + problem.n_peaks + 1))
-            out[0], out[1], out[2], out[3] = s, c, busy, comm_s
-            out[4:] = _pack(ev).ravel()
+            out = np.empty(5 + result.size)
+            out[0], out[1], out[2], out[3], out[4] = s, c, busy, comm_s, part
+            out[5:] = result.ravel()
         except Exception:
             text = traceback.format_exc()
             comm.Send(np.frombuffer(text.encode(), dtype=np.uint8), dest=0, tag=TAG_ERROR)

@@ -120,6 +120,33 @@ class SuspensionProblem:
         full = self.full_designs(X)
         for _ in range(self.repeat):
             chans, ok = analyse_batch_on(full, *self._roads, self.dt)
+        return self._evaluation(chans, ok)
+
+    # -- the analysis in parts: one road profile each (finer work for load balance) --
+    @property
+    def n_parts(self) -> int:
+        """Independent parts of one analysis: the road profiles."""
+        return len(self._roads[3])
+
+    def evaluate_part(self, X: np.ndarray, part: int) -> np.ndarray:
+        """Road profile ``part`` of ``evaluate(X)``: (n, 7) channel maxima, then 1.0 where
+        the integration stayed finite. ``combine`` of every part is ``evaluate``, bitwise."""
+        if not (isinstance(part, (int, np.integer)) and 0 <= part < self.n_parts):
+            raise ValueError(f"part must be an integer in 0..{self.n_parts - 1}; got {part!r}")
+        X = check_designs(X, self.names)
+        full = self.full_designs(X)
+        one = tuple(a[part : part + 1] for a in self._roads)
+        for _ in range(self.repeat):
+            chans, ok = analyse_batch_on(full, *one, self.dt)
+        return np.column_stack([chans[:, 0, :], ok.astype(np.float64)])
+
+    def combine(self, parts: list[np.ndarray]) -> Evaluation:
+        """The ``Evaluation`` of ``evaluate_part``'s results for parts 0, 1, ..."""
+        chans = np.stack([p[:, :-1] for p in parts], axis=1)
+        ok = np.logical_and.reduce([p[:, -1] != 0.0 for p in parts])
+        return self._evaluation(chans, ok)
+
+    def _evaluation(self, chans: np.ndarray, ok: np.ndarray) -> Evaluation:
         worst = chans.max(axis=1)  # (n, 6) maxima over the profiles
         constraints = worst - _LIMITS
         objective = worst[:, 0].copy()
