@@ -51,7 +51,7 @@ from ..evaluators.serial import Interrupted, RankTiming
 from ..problems.base import Evaluation, Problem
 
 TAG_TASK, TAG_STOP, TAG_RESULT, TAG_ERROR = 11, 12, 13, 14
-LANES = 8
+LANES = 8  # chunks are whole blocks of this many designs unless the problem says (``lanes``)
 SPIN_SECONDS = 0.002
 PREFETCH = 2
 # the master's chunks go to a helper thread when a block takes at least this long
@@ -144,6 +144,8 @@ class MasterWorkerEvaluator:
         self.timing = RankTiming.zeros(self.n_ranks)
         self._m, self._p = problem.n_constraints, problem.n_peaks
         self._width = 1 + self._m + self._p + 1
+        # the designs the kernel analyses together: chunks are whole multiples of it
+        self._lanes = int(getattr(problem, "lanes", LANES))
         self.sent = 0  # designs sent to workers, over the run
         self.split_chunks = 0  # last chunks handed out one part a task, over the run
         # a batch whose analyses would take less than this runs on the master alone:
@@ -163,8 +165,8 @@ class MasterWorkerEvaluator:
         self.comm.Reduce(mine, worst, op=MPI.MAX, root=0)
         # one block's time, so that the first generation is already split the right way
         t0 = time.perf_counter()
-        self.problem.evaluate(np.repeat(middle[None, :], LANES, axis=0))
-        self._seconds_per_design = (time.perf_counter() - t0) / LANES
+        self.problem.evaluate(np.repeat(middle[None, :], self._lanes, axis=0))
+        self._seconds_per_design = (time.perf_counter() - t0) / self._lanes
         return float(worst[0])
 
     def take_timing(self) -> RankTiming:
@@ -184,8 +186,9 @@ class MasterWorkerEvaluator:
         Rounded down to a multiple of the lane count (at least one lane), so the
         chunks that workers hold in advance never add up to more than their share.
         """
-        size = remaining // (2 * self.n_ranks * PREFETCH) // LANES * LANES
-        size = max(LANES, size)
+        lanes = self._lanes
+        size = remaining // (2 * self.n_ranks * PREFETCH) // lanes * lanes
+        size = max(lanes, size)
         if cap is not None:
             size = min(size, cap)
         return min(size, remaining)
@@ -219,7 +222,7 @@ class MasterWorkerEvaluator:
             if pending:
                 return pending.popleft()
             c = self._guided(n - next_row, cap)
-            if split and n - next_row <= LANES:  # the last chunk: one task a part
+            if split and n - next_row <= self._lanes:  # the last chunk: one task a part
                 c = n - next_row
                 self.split_chunks += 1
                 pending.extend((next_row, c, part) for part in range(1, parts))
@@ -267,7 +270,7 @@ class MasterWorkerEvaluator:
         # releases the GIL), so this thread answers every worker at once instead of
         # after its chunk; cheap ones stay on this thread (a hand-off costs ~0.1 ms).
         threaded = self.n_ranks > 1 and not self._local_only and spd is not None
-        threaded = threaded and spd * LANES >= THREAD_SECONDS
+        threaded = threaded and spd * self._lanes >= THREAD_SECONDS
         running: list = []  # at most one (chunk, future) on the helper thread
 
         def start(chunk: tuple[int, int]) -> None:
@@ -332,7 +335,7 @@ class MasterWorkerEvaluator:
             ) or self.comm.Iprobe(source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status):
                 src = receive()
                 # top the worker up; near the end one chunk each, for an even finish
-                depth = PREFETCH if n - next_row > 2 * LANES * self.n_ranks else 1
+                depth = PREFETCH if n - next_row > 2 * self._lanes * self.n_ranks else 1
                 while (next_row < n or pending) and not dropping and len(outstanding[src]) < depth:
                     send(src, take())
                 continue
@@ -349,7 +352,7 @@ class MasterWorkerEvaluator:
                     start(mine.popleft())
                     continue
                 if (next_row < n or pending) and (self.master_share > 0 or self.n_ranks == 1):
-                    start(take(cap=LANES))
+                    start(take(cap=self._lanes))
                     continue
             if running:
                 wait([running[0][1]], timeout=THREAD_POLL_SECONDS)

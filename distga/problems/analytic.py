@@ -22,6 +22,7 @@ class AnalyticProblem:
     n_constraints = 1
     n_peaks = 1
     constraint_names = ("g1_mean",)
+    lanes = 1  # designs are analysed one at a time: any chunk size costs the same per design
 
     def __init__(self, n_var: int = 8, work: int = 0) -> None:
         if not (isinstance(n_var, int) and n_var >= 1):

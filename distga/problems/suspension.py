@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from ..model import analyse_batch_on, params, road_table
+from ..model.kernels import LANES
 from .base import Evaluation, check_designs
 
 VARIANTS = ("active", "passive")
@@ -51,6 +52,7 @@ class SuspensionProblem:
     n_constraints = 6
     n_peaks = 2
     constraint_names = CONSTRAINT_NAMES
+    lanes = LANES  # the kernel analyses designs in blocks of this many
 
     def __init__(
         self,
