@@ -72,7 +72,7 @@ from mpi4py import MPI
 from distga.problems import SuspensionProblem
 from distga.parallel import MasterWorkerEvaluator, serve
 comm = MPI.COMM_WORLD
-p = SuspensionProblem("{variant}")
+p = SuspensionProblem("{variant}", repeat=10)  # costly blocks: threaded, last chunk split
 if comm.rank == 0:
     rng = np.random.default_rng(9)
     X = p.lower + (p.upper - p.lower) * rng.random((157, p.n_var))

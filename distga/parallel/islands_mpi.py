@@ -46,7 +46,7 @@ class MPIRouter:
         island_ranks,
         master_share=1.0,
         chunking="dynamic",
-        min_parallel_seconds=0.003,
+        min_parallel_seconds=0.01,
     ) -> None:
         self.world = world
         self.problem = problem
@@ -122,7 +122,7 @@ class MPIRouter:
 
 
 def lead_island(
-    problem: Problem, world, group, master_share=1.0, chunking="dynamic", min_parallel_seconds=0.003
+    problem: Problem, world, group, master_share=1.0, chunking="dynamic", min_parallel_seconds=0.01
 ) -> int:
     """A non-zero island leader's loop: analyse rank 0's batches on this group."""
     import traceback

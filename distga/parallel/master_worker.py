@@ -53,6 +53,8 @@ from ..problems.base import Evaluation, Problem
 TAG_TASK, TAG_STOP, TAG_RESULT, TAG_ERROR = 11, 12, 13, 14
 LANES = 8  # chunks are whole blocks of this many designs unless the problem says (``lanes``)
 SPIN_SECONDS = 0.002
+DOZE_AFTER_SECONDS = 0.2  # an idle rank polls every 1 ms, after this long every DOZE_SECONDS
+DOZE_SECONDS = 0.02
 PREFETCH = 2
 # the master's chunks go to a helper thread when a block takes at least this long
 THREAD_SECONDS = 0.002
@@ -73,17 +75,22 @@ def _poll(comm, source: int, tag: int, status, give_up: Callable[[], bool] | Non
 
     Spins with ``sched_yield`` for ``SPIN_SECONDS`` (a free core answers at once, an
     oversubscribed one runs its other ranks), then sleeps between probes with a
-    back-off up to 1 ms, so a long-idle rank costs no CPU.
+    back-off up to 1 ms, and up to ``DOZE_SECONDS`` once idle for
+    ``DOZE_AFTER_SECONDS``, so a long-idle rank costs no CPU.
     """
     t0 = time.perf_counter()
     pause = 0.0
     while not comm.Iprobe(source=source, tag=tag, status=status):
         if give_up is not None and give_up():
             return False
-        if time.perf_counter() - t0 < SPIN_SECONDS:
+        waited = time.perf_counter() - t0
+        if waited < SPIN_SECONDS:
             os.sched_yield()
         else:
-            pause = min(1e-3, pause * 2 if pause else 2e-5)
+            # a rank idle for long (all batches on rank 0) wakes rarely, so that it does
+            # not slow the busy one; one between tasks answers within a millisecond
+            cap = 1e-3 if waited < DOZE_AFTER_SECONDS else DOZE_SECONDS
+            pause = min(cap, pause * 2 if pause else 2e-5)
             time.sleep(pause)
     return True
 
@@ -132,7 +139,7 @@ class MasterWorkerEvaluator:
         master_share: float = 1.0,
         chunking: str = "dynamic",
         stop_requested: Callable[[], bool] | None = None,
-        min_parallel_seconds: float = 0.003,
+        min_parallel_seconds: float = 0.01,
     ):
         self.problem = problem
         self.comm = comm
@@ -213,7 +220,9 @@ class MasterWorkerEvaluator:
             self._local_only = False
 
         parts = getattr(self.problem, "n_parts", 1)
-        split = parts > 1 and self.n_ranks > 1 and not static
+        # only for costly blocks: on cheap ones the extra task and the merge cost more
+        costly = spd is not None and spd * self._lanes >= THREAD_SECONDS
+        split = parts > 1 and self.n_ranks > 1 and not static and costly
         pending: deque = deque()  # the last chunk's part tasks not yet handed out
         partials: dict[int, dict[int, np.ndarray]] = {}  # start -> part -> rows
 
