@@ -21,19 +21,9 @@ from collections.abc import Callable
 import numpy as np
 
 from . import _cache_kernels as K
-from .ga._kernels import genome_integers
 from .problems.base import Evaluation
 
 SCOPES = ("none", "generation", "run")
-
-
-def genome_keys(genomes: np.ndarray) -> list:
-    """One hashable key per genome row: the genome as an integer (up to 64 sites),
-    else its packed bits."""
-    if genomes.shape[1] <= 64:
-        return genome_integers(np.ascontiguousarray(genomes, dtype=np.uint8)).tolist()
-    packed = np.packbits(genomes, axis=1)
-    return [row.tobytes() for row in packed]
 
 
 class _IntIndex:
@@ -75,7 +65,7 @@ class _BytesIndex:
         return len(self.table)
 
     def plan(self, genomes: np.ndarray) -> tuple[list, np.ndarray]:
-        keys = genome_keys(genomes)
+        keys = [row.tobytes() for row in np.packbits(genomes, axis=1)]
         table, first = self.table, {}
         for i, k in enumerate(keys):
             if k not in table and k not in first:

@@ -126,7 +126,6 @@ def prepare_run(args) -> tuple:
     _check_out(out, args.resume, args.overwrite)
     if args.resume:
         _wait_for_writer(out)
-    if args.resume:
         return _resume_job(out, args.job, args.overrides, args.seed), out, True
     try:
         job = load_job(args.job, args.overrides, args.seed)

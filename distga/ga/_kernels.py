@@ -56,19 +56,6 @@ def decode_levels(genomes, n_var, bits, gray):
 
 
 @njit(cache=True)
-def genome_integers(genomes):
-    """Each genome of at most 64 sites as one unsigned integer (its bits, first site highest)."""
-    n, length = genomes.shape
-    out = np.empty(n, dtype=np.uint64)
-    for i in range(n):
-        value = np.uint64(0)
-        for s in range(length):
-            value = (value << np.uint64(1)) | np.uint64(genomes[i, s])
-        out[i] = value
-    return out
-
-
-@njit(cache=True)
 def penalised(objective, constraints, diverged, fmax, alpha, eta):
     """``fmax - alpha f - eta sum(max(0, g))``, summed left to right; -inf where unusable."""
     n, m = constraints.shape

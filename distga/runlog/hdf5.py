@@ -63,9 +63,9 @@ _MIGRATION_FIELDS = ("generation", "source", "target", "objective")
 
 
 def population_buffers(data: dict) -> list:
-    """One generation's population row (``append_population``'s ``data``) as buffers of
-    its fields in the datasets' order and types; joined, ``append_population_packed``
-    reads them."""
+    """One generation's population row (a dict of the per-generation datasets' values) as
+    buffers of its fields in the datasets' order and types; joined,
+    ``RunWriter.append_population_packed`` reads them."""
     parts = []
     for name, (_, dtype, _) in _PER_GENERATION.items():
         v = data[name]
@@ -76,11 +76,6 @@ def population_buffers(data: dict) -> list:
         else:
             parts.append(np.ascontiguousarray(v, dtype=dtype))
     return parts
-
-
-def pack_population(data: dict) -> bytes:
-    """``population_buffers`` joined into one bytes object."""
-    return b"".join(memoryview(b).cast("B") for b in population_buffers(data))
 
 
 def library_versions() -> dict[str, str]:
@@ -274,25 +269,20 @@ class RunWriter:
         self._best = {name: ds for name, ds in self.best.items()}
         self._marker = None  # opened after the switch to SWMR, which refuses open attributes
 
-    def append_population(self, island: int, row: int, data: dict) -> None:
-        """Write generation ``row`` (0-based) of population ``island``; not yet committed."""
-        rows = self._pop_rows[island]
-        for name in _PER_GENERATION:
-            rows[name].put(row, data[name])
-
     def append_population_packed(self, island: int, row: int, payload: bytes) -> None:
-        """``append_population`` of a row packed by ``pack_population``."""
-        rows = self._pop_rows[island]
-        offset = 0
-        for name in _PER_GENERATION:
-            r = rows[name]
-            r.put(row, np.frombuffer(payload, r.dtype, count=r.count, offset=offset))
-            offset += r.count * r.dtype.itemsize
-        if offset != len(payload):
+        """Write generation ``row`` (0-based) of population ``island``, its fields packed
+        as ``population_buffers`` gives them; not yet committed."""
+        rows = [self._pop_rows[island][name] for name in _PER_GENERATION]
+        need = sum(r.count * r.dtype.itemsize for r in rows)
+        if need != len(payload):
             raise RunLogError(
                 f"a packed row of population {island} holds {len(payload)} bytes, "
-                f"not the {offset} its datasets need"
+                f"not the {need} its datasets need"
             )
+        offset = 0
+        for r in rows:
+            r.put(row, np.frombuffer(payload, r.dtype, count=r.count, offset=offset))
+            offset += r.count * r.dtype.itemsize
 
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
         t = self._timing_rows
