@@ -215,11 +215,8 @@ class Runner:
         self.best = None
         last = None
         compile_seconds = self.evaluator.warm_up() + warm_up_loops(self)
-        if resume:
-            with RunReader(self.out) as reader:
-                fresh = reader.generations == 0
-            if fresh:  # killed before its first generation: start it again
-                resume, self.overwrite = False, True
+        if resume and not has_generations(self.out):  # killed before its first: start again
+            resume, self.overwrite = False, True
         if resume:
             with RunReader(self.out) as reader:
                 last = self._restore(reader, rng)
@@ -351,6 +348,12 @@ def with_writer(body: Callable[[WriterProcess], RunResult]) -> RunResult:
         raise
     writer.close()
     return result
+
+
+def has_generations(path) -> bool:
+    """Whether the run log at ``path`` holds a complete generation to resume from."""
+    with RunReader(path) as reader:
+        return reader.generations > 0
 
 
 def warm_up_loops(runner) -> float:

@@ -37,6 +37,7 @@ from ..driver import (
     _rng_json,
     _status_of,
     generation_row,
+    has_generations,
     improved_best,
     restore_population,
     summary_lines,
@@ -173,11 +174,8 @@ class IslandRunner:
         gens: list[Generation] | None = None
         done = [None] * self.k  # generation at which each island met its stop rule
         g = 0
-        if resume:
-            with RunReader(self.out) as reader:
-                fresh = reader.generations == 0
-            if fresh:  # killed before its first generation: start it again
-                resume, self.overwrite = False, True
+        if resume and not has_generations(self.out):  # killed before its first: start again
+            resume, self.overwrite = False, True
         if resume:
             with RunReader(self.out) as reader:
                 status = reader.status

@@ -220,7 +220,8 @@ class MasterWorkerEvaluator:
             self._local_only = False
 
         parts = getattr(self.problem, "n_parts", 1)
-        # only for costly blocks: on cheap ones the extra task and the merge cost more
+        # a block that takes a few ms: worth a helper thread (below) and a split tail; on
+        # cheaper ones the hand-off, the extra task and the merge cost more than they save
         costly = spd is not None and spd * self._lanes >= THREAD_SECONDS
         split = parts > 1 and self.n_ranks > 1 and not static and costly
         pending: deque = deque()  # the last chunk's part tasks not yet handed out
@@ -267,24 +268,22 @@ class MasterWorkerEvaluator:
             outstanding[worker].append(chunk)
             self.sent += share(c, part)
 
-        def local(chunk: tuple[int, int, int]) -> None:
+        def finish(chunk: tuple[int, int, int], result: np.ndarray, seconds: float) -> None:
             s, c, part = chunk
-            t0 = time.perf_counter()
-            result = _analyse_task(self.problem, designs[s : s + c], part)
-            busy[0] += time.perf_counter() - t0
+            busy[0] += seconds
             place(s, c, part, result)
             counts[0] += share(c, part)
 
         # Costly batches: the master's own chunks run on a helper thread (the kernel
         # releases the GIL), so this thread answers every worker at once instead of
         # after its chunk; cheap ones stay on this thread (a hand-off costs ~0.1 ms).
-        threaded = self.n_ranks > 1 and not self._local_only and spd is not None
-        threaded = threaded and spd * self._lanes >= THREAD_SECONDS
+        threaded = self.n_ranks > 1 and not self._local_only and costly
         running: list = []  # at most one (chunk, future) on the helper thread
 
-        def start(chunk: tuple[int, int]) -> None:
+        def start(chunk: tuple[int, int, int]) -> None:
             if not threaded:
-                local(chunk)
+                s, c, part = chunk
+                finish(chunk, *_timed_task(self.problem, designs[s : s + c], part))
                 return
             if self._helper is None:
                 from concurrent.futures import ThreadPoolExecutor
@@ -295,11 +294,8 @@ class MasterWorkerEvaluator:
             running.append((chunk, future))
 
         def collect() -> None:
-            (s, c, part), future = running.pop()
-            result, seconds = future.result()
-            busy[0] += seconds
-            place(s, c, part, result)
-            counts[0] += share(c, part)
+            chunk, future = running.pop()
+            finish(chunk, *future.result())
 
         status = MPI.Status()
 
