@@ -135,7 +135,8 @@ def test_exception_on_a_worker_ends_the_job(tmp_path):
     assert "injected test fault on rank 1" in r.stderr and "Traceback" in r.stderr
     with h5py.File(out, "r", swmr=True) as f:
         assert f.attrs["status"] == "failed"
-        assert f.attrs["generations"] >= 1  # completed generations are kept
+        # rank 1 fails in batch 3 (the 4th generation's analyses): the 3 before are kept
+        assert f.attrs["generations"] == 3
         assert "rank 1" in f.attrs["stop_reason"]
 
 
@@ -157,7 +158,8 @@ def test_worker_killed_mid_run_ends_the_job(tmp_path):
     assert time.monotonic() - t0 < 30
     assert r.returncode != 0
     with h5py.File(out, "r", swmr=True) as f:
-        assert f.attrs["generations"] >= 1
+        # rank 2 dies in batch 4 or later; the commit in flight may be lost
+        assert f.attrs["generations"] >= 3
         # the launcher kills rank 0 too; its writer process closes the log
         assert f.attrs["status"] in ("failed", "interrupted"), f.attrs["status"]
         n = f.attrs["generations"]

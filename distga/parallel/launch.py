@@ -53,8 +53,10 @@ def library_version() -> str:
 def _fault_hook():
     """Test hooks for fault cases, set by environment variables:
 
-    ``DISTGA_TEST_FAULT=RANK:TASK`` makes that worker raise before its TASK-th
-    analysis; ``DISTGA_TEST_KILL=RANK:TASK`` makes it SIGKILL itself instead.
+    ``DISTGA_TEST_FAULT=RANK:BATCH`` makes that worker raise before its first
+    analysis in the master's BATCH-th batch or later (batch 0 is the first
+    generation's); ``DISTGA_TEST_KILL=RANK:BATCH`` makes it SIGKILL itself instead.
+    Batches, unlike a worker's tasks, do not depend on the hand-out's timing.
     """
     from mpi4py import MPI
 
@@ -67,12 +69,12 @@ def _fault_hook():
     if not hooks:
         return None
 
-    def fault(n_tasks: int) -> None:
+    def fault(batch: int) -> None:
         for var, at in hooks:
-            if n_tasks >= at:
+            if batch >= at:
                 if var == "DISTGA_TEST_KILL":
                     os.kill(os.getpid(), signal.SIGKILL)
-                raise RuntimeError(f"injected test fault on rank {rank} at task {n_tasks}")
+                raise RuntimeError(f"injected test fault on rank {rank} in batch {batch}")
 
     return fault
 

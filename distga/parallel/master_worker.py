@@ -155,6 +155,7 @@ class MasterWorkerEvaluator:
         self._lanes = int(getattr(problem, "lanes", LANES))
         self.sent = 0  # designs sent to workers, over the run
         self.split_chunks = 0  # last chunks handed out one part a task, over the run
+        self.batches = 0  # analyse() calls so far; each task carries its batch's number
         # a batch whose analyses would take less than this runs on the master alone:
         # messages and waking the workers would cost more than they save
         self.min_parallel_seconds = min_parallel_seconds
@@ -204,6 +205,8 @@ class MasterWorkerEvaluator:
     def analyse(self, designs: np.ndarray) -> Evaluation:
         designs = np.ascontiguousarray(designs, dtype=np.float64)
         n = len(designs)
+        batch = self.batches
+        self.batches += 1
         rows = np.empty((n, self._width))
         t_start = time.perf_counter()
         busy = np.zeros(self.n_ranks)
@@ -259,9 +262,9 @@ class MasterWorkerEvaluator:
 
         def send(worker: int, chunk: tuple[int, int, int]) -> None:
             s, c, part = chunk
-            msg = np.empty(3 + c * designs.shape[1])
-            msg[0], msg[1], msg[2] = s, c, part
-            msg[3:] = designs[s : s + c].ravel()
+            msg = np.empty(4 + c * designs.shape[1])
+            msg[0], msg[1], msg[2], msg[3] = batch, s, c, part
+            msg[4:] = designs[s : s + c].ravel()
             t0 = time.perf_counter()
             self.comm.Send(msg, dest=worker, tag=TAG_TASK)
             comm_s[0] += time.perf_counter() - t0
@@ -387,7 +390,8 @@ class MasterWorkerEvaluator:
 def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) -> int:
     """A worker's loop: analyse tasks from rank 0 until told to stop; the exit code.
 
-    ``fault(n_tasks)`` is a test hook called before each analysis (it may raise).
+    ``fault(batch)`` is a test hook called before each analysis with the number of
+    the master's batch (generation) the task belongs to; it may raise.
     An exception is sent to the master with its traceback and the worker then
     waits for the master's stop (the master ends the job).
     """
@@ -397,7 +401,6 @@ def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) ->
     problem.evaluate(0.5 * (problem.lower + problem.upper)[None, :])
     warm = np.array([time.perf_counter() - t0])
     comm.Reduce(warm, None, op=MPI.MAX, root=0)
-    tasks = 0
     comm_s = 0.0
     while True:
         _poll(comm, 0, MPI.ANY_TAG, status)
@@ -408,12 +411,12 @@ def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) ->
         comm_s += time.perf_counter() - t0
         if tag == TAG_STOP:
             return int(buf[0])
-        s, c, part = int(buf[0]), int(buf[1]), int(buf[2])
+        batch, s, c, part = int(buf[0]), int(buf[1]), int(buf[2]), int(buf[3])
         try:
             if fault is not None:
-                fault(tasks)
+                fault(batch)
             t1 = time.perf_counter()
-            result = _analyse_task(problem, buf[3:].reshape(c, n_var), part)
+            result = _analyse_task(problem, buf[4:].reshape(c, n_var), part)
             busy = time.perf_counter() - t1
             out = np.empty(5 + result.size)
             out[0], out[1], out[2], out[3], out[4] = s, c, busy, comm_s, part
@@ -432,4 +435,3 @@ def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) ->
         t0 = time.perf_counter()
         comm.Send(out, dest=0, tag=TAG_RESULT)
         comm_s = time.perf_counter() - t0
-        tasks += 1
