@@ -25,6 +25,7 @@ from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
 from .problems import Evaluation, make_problem
 from .runlog import RunReader, WriterProcess, repair
+from .runlog.packing import warm_up as packing_warm_up
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 
@@ -184,14 +185,9 @@ class Runner:
         self, writer, gen: Generation, rng, seconds: float, timing, master_overhead: float
     ) -> None:
         """Send generation ``gen`` to the run log's writer process and commit it."""
-        row = gen.generation - 1
-        writer.append_population(0, row, generation_row(gen, self.cached, seconds, rng))
-        writer.append_timing(row, timing, master_overhead)
-        improved = improved_best(gen, self.best, island=0)
-        if improved is not None:
-            self.best = improved
-            writer.set_best(**improved)
-        writer.commit(row + 1)
+        self.best = record_population(writer, 0, gen, self.cached, seconds, rng, self.best)
+        writer.append_timing(gen.generation - 1, timing, master_overhead)
+        writer.commit(gen.generation)
 
     # -- resume ------------------------------------------------------------
     def _restore(self, reader: RunReader, rng: np.random.Generator) -> Generation:
@@ -360,6 +356,7 @@ def warm_up_loops(runner) -> float:
     """Compile or load the GA's and the cache's loops for ``runner``'s job; seconds taken."""
     t0 = time.perf_counter()
     ga_warm_up(runner.config, runner.encoding, runner.fitness_config)
+    packing_warm_up()
     p = runner.problem
     cache_warm_up(p.n_constraints, p.n_peaks, runner.encoding.length)
     return time.perf_counter() - t0
@@ -415,6 +412,19 @@ def generation_row(gen: Generation, cached: CachedEvaluation, seconds: float, rn
         "wall_time": seconds,
         "rng_state": _rng_json(rng),
     }
+
+
+def record_population(
+    writer, island: int, gen: Generation, cached: CachedEvaluation, seconds: float, rng, best
+) -> dict | None:
+    """Queue generation ``gen`` of population ``island``, and its best design where it
+    beats ``best`` (which the writer takes from the row); the best record after it."""
+    writer.append_population(island, gen.generation - 1, generation_row(gen, cached, seconds, rng))
+    improved = improved_best(gen, best, island)
+    if improved is None:
+        return best
+    writer.set_best_from_row(island, best_candidate(gen), gen.generation, improved["feasible"])
+    return improved
 
 
 def improved_best(gen: Generation, best: dict | None, island: int) -> dict | None:

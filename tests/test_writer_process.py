@@ -54,7 +54,7 @@ def test_generations_round_trip_through_the_writer_process(tmp_path):
     out = tmp_path / "w.h5"
     w = WriterProcess().create(out, {"job": "x", "seed": 1}, **SHAPES)
     _write(w, 3)
-    w.set_best(objective=1.5, generation=2)
+    w.set_best_from_row(0, 1, 3, True)  # design 1 of the row last appended (generation 3)
     w.set_status("converged", "converged")
     w.close()
     w.close()  # a second close does nothing
@@ -70,7 +70,12 @@ def test_generations_round_trip_through_the_writer_process(tmp_path):
         t = r.timing()
         assert np.array_equal(t["rank_busy"][2], [2, 4])
         assert np.array_equal(t["rank_designs"][:, 1], [1, 1, 1])
-        assert r.best()["objective"] == 1.5
+        best, row = r.best(), _row(2)
+        for k, v in (("design", "designs"), ("genome", "genomes"), ("constraints", "constraints")):
+            assert np.array_equal(best[k], row[v][1]), k
+        assert np.array_equal(best["peaks"], row["peaks"][1])
+        assert best["objective"] == row["objective"][1] and best["fitness"] == row["fitness"][1]
+        assert best["generation"] == 3 and best["population"] == 0 and best["feasible"]
         assert r.f["populations/0/objective"].shape == (3, 4)  # trimmed to the commits
 
 
@@ -147,3 +152,15 @@ def test_a_killed_feeder_leaves_a_closed_file_marked_failed(tmp_path):
         assert r.generations == 3
         assert r.f["populations/0/genomes"].shape[0] == 3
         assert np.array_equal(r.population()["objective"][2], _row(2)["objective"])
+
+
+def test_the_writer_is_not_bound_to_the_core_of_its_rank(tmp_path):
+    # an MPI launcher that binds rank 0 to one core would otherwise put the writer there
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(allowed)})
+    try:
+        w = WriterProcess().create(tmp_path / "a.h5", {"job": "x"}, **SHAPES)  # child is up
+        assert os.sched_getaffinity(w._proc.pid) == allowed
+        w.close()
+    finally:
+        os.sched_setaffinity(0, allowed)

@@ -36,9 +36,8 @@ from ..driver import (
     _progress_line,
     _rng_json,
     _status_of,
-    generation_row,
     has_generations,
-    improved_best,
+    record_population,
     restore_population,
     summary_lines,
     versions,
@@ -143,13 +142,7 @@ class IslandRunner:
         )
 
     def _record(self, writer, i, gen: Generation, rng, seconds):
-        writer.append_population(
-            i, gen.generation - 1, generation_row(gen, self.cached[i], seconds, rng)
-        )
-        improved = improved_best(gen, self.best, island=i)
-        if improved is not None:
-            self.best = improved
-            writer.set_best(**improved)
+        self.best = record_population(writer, i, gen, self.cached[i], seconds, rng, self.best)
 
     def _restore(self, reader, rngs, mig_rng) -> tuple[list[Generation], list]:
         """Islands, caches, streams, stop flags and best design after the last logged generation."""

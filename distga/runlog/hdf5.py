@@ -62,20 +62,24 @@ _TIMING = ("rank_busy", "rank_comm", "rank_idle", "rank_designs")
 _MIGRATION_FIELDS = ("generation", "source", "target", "objective")
 
 
-def population_buffers(data: dict) -> list:
-    """One generation's population row (a dict of the per-generation datasets' values) as
-    buffers of its fields in the datasets' order and types; joined,
-    ``RunWriter.append_population_packed`` reads them."""
-    parts = []
-    for name, (_, dtype, _) in _PER_GENERATION.items():
-        v = data[name]
-        if isinstance(v, bytes):
-            if len(v) > RNG_BYTES:
-                raise RunLogError(f"{name}: {len(v)} bytes, more than the {RNG_BYTES} it holds")
-            parts.append(v.ljust(RNG_BYTES, b"\0"))
-        else:
-            parts.append(np.ascontiguousarray(v, dtype=dtype))
-    return parts
+# the order of a packed population row (``packing.RowPacker``): the 8-byte fields,
+# then the 1-byte ones, then the RNG state, so that every field is aligned
+PACKED_ORDER = (
+    "designs",
+    "fitness",
+    "objective",
+    "constraints",
+    "peaks",
+    "new_analyses",
+    "cache_hits",
+    "best_index",
+    "best_share",
+    "wall_time",
+    "diverged",
+    "genomes",
+    "rng_state",
+)
+assert sorted(PACKED_ORDER) == sorted(_PER_GENERATION)
 
 
 def library_versions() -> dict[str, str]:
@@ -268,21 +272,48 @@ class RunWriter:
             self._timing_rows["migration_rng_state"] = _Rows(f["migration_rng_state"])
         self._best = {name: ds for name, ds in self.best.items()}
         self._marker = None  # opened after the switch to SWMR, which refuses open attributes
+        self._last_rows: dict[int, dict] = {}  # island -> its last appended row's fields
 
     def append_population_packed(self, island: int, row: int, payload: bytes) -> None:
         """Write generation ``row`` (0-based) of population ``island``, its fields packed
-        as ``population_buffers`` gives them; not yet committed."""
-        rows = [self._pop_rows[island][name] for name in _PER_GENERATION]
-        need = sum(r.count * r.dtype.itemsize for r in rows)
+        in ``PACKED_ORDER``; not yet committed."""
+        rows = self._pop_rows[island]
+        need = sum(r.count * r.dtype.itemsize for r in rows.values())
         if need != len(payload):
             raise RunLogError(
                 f"a packed row of population {island} holds {len(payload)} bytes, "
                 f"not the {need} its datasets need"
             )
-        offset = 0
-        for r in rows:
-            r.put(row, np.frombuffer(payload, r.dtype, count=r.count, offset=offset))
+        offset, fields = 0, {}
+        for name in PACKED_ORDER:
+            r = rows[name]
+            fields[name] = v = np.frombuffer(payload, r.dtype, count=r.count, offset=offset)
+            r.put(row, v)
             offset += r.count * r.dtype.itemsize
+        self._last_rows[island] = fields
+
+    def set_best_from_row(self, island: int, index: int, generation: int, feasible: bool) -> None:
+        """``set_best`` with design ``index`` of the population row last appended to
+        ``island``, found in generation ``generation``."""
+        f = self._last_rows.get(island)
+        if f is None:
+            raise RunLogError(f"population {island} has no appended row to take the best from")
+
+        def part(name, width):
+            return f[name][index * width : (index + 1) * width]
+
+        r = self._pop_rows[island]
+        self.set_best(
+            design=part("designs", r["designs"].tail[1]),
+            genome=part("genomes", r["genomes"].tail[1]),
+            objective=f["objective"][index],
+            fitness=f["fitness"][index],
+            constraints=part("constraints", r["constraints"].tail[1]),
+            peaks=part("peaks", r["peaks"].tail[1]),
+            generation=generation,
+            population=island,
+            feasible=feasible,
+        )
 
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
         t = self._timing_rows

@@ -42,15 +42,15 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .hdf5 import RunLogError, population_buffers
+from .hdf5 import RunLogError
 
 PROFILE = bool(os.environ.get("DISTGA_PROF"))
 _FRAME = struct.Struct("<Q")  # a message's length
 _RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
-_ROW = struct.Struct("<qq")  # population row: island, row
-_TIMING = struct.Struct("<qdq")  # timing row: row, master overhead, ranks
-_COMMIT = struct.Struct("<q")
-PICKLED, POPULATION, TIMING, COMMIT = range(4)
+_ROW = struct.Struct("<BQqq")  # a population row's record: code, length, island, row
+_BEST = struct.Struct("<BQqqq?")  # code, length, island, index in the row, generation, feasible
+_COMMIT = struct.Struct("<BQq")  # code, length, generations
+PICKLED, POPULATION, TIMING, COMMIT, BEST = range(5)
 _OK = b"ok"  # the answer to a message that went well; otherwise the pickled traceback
 _IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
 NICENESS = 5  # the writer yields the cores to busy ranks; it needs about 2 % of one
@@ -98,6 +98,20 @@ def _records(frame: bytes):
         at += _RECORD.size
         yield code, view[at : at + n]
         at += n
+
+
+def unbind() -> None:
+    """Let this process run on any core it may use, not only its parent's.
+
+    An MPI launcher (Open MPI by default, srun, a site's binding policy) binds each
+    rank to a core, and a child inherits the binding: the writer would then take
+    rank 0's own core. The kernel cuts the mask down to the cores the job may use
+    (its cpuset), and the lower priority keeps the writer out of the ranks' way.
+    """
+    try:
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    except (AttributeError, OSError):  # not Linux, or no such core allowed: keep the mask
+        pass
 
 
 def writer_identity() -> str:
@@ -168,16 +182,23 @@ class WriterProcess:
         self._inbox = bytearray()  # answer bytes read but not yet used
         self._closed = False
         self.path = None
+        from .packing import RowPacker  # numba: the run's process only
+
+        self._packer = RowPacker()
 
     # -- the channel --------------------------------------------------------
-    def _queue_record(self, code: int, *body) -> None:
-        """Queue a record whose body is the buffers ``body`` (bytes or contiguous arrays)."""
+    def _queue_record(self, code: int, body: bytes) -> None:
+        """Queue a record whose body is ``body``."""
+        self._queue_head(_RECORD.pack(code, len(body)), body, size=len(body))
+
+    def _queue_head(self, head: bytes, *body, size: int) -> None:
+        """Queue a record: ``head`` (its code and length first) and the buffers ``body``
+        (bytes or contiguous arrays, ``size`` bytes in all)."""
         if self._closed:
             raise RunLogError(f"{self.path}: the run log is closed")
-        n = sum([b.nbytes if isinstance(b, np.ndarray) else len(b) for b in body])
-        self._queue.append(_RECORD.pack(code, n))
+        self._queue.append(head)
         self._queue.extend(body)
-        self._queued += _RECORD.size + n
+        self._queued += len(head) + size
 
     def _call(self, op: str, *args, reply: bool = False, **kwargs) -> None:
         """Queue ``RunWriter.op(*args, **kwargs)``; an answered call sends the queue."""
@@ -237,15 +258,18 @@ class WriterProcess:
 
     # -- the RunWriter interface ---------------------------------------------
     def append_population(self, island: int, row: int, data: dict) -> None:
-        self._queue_record(POPULATION, _ROW.pack(island, row), *population_buffers(data))
+        """Queue a row of population ``island`` (the per-generation datasets' values)."""
+        wide, narrow, state = body = self._packer.pack(island, data)
+        size = wide.nbytes + narrow.nbytes + len(state)
+        n = size + _ROW.size - _RECORD.size
+        self._queue_head(_ROW.pack(POPULATION, n, island, row), *body, size=size)
 
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
-        self._queue_record(
-            TIMING,
-            _TIMING.pack(row, master_overhead, len(timing.busy)),
-            np.concatenate([timing.busy, timing.comm, timing.idle]).tobytes(),
-            np.ascontiguousarray(timing.designs, dtype=np.int64).tobytes(),
-        )
+        """Queue a timing row (``RankTiming``: busy, comm, idle, designs a rank)."""
+        t = np.concatenate(([row, master_overhead], timing.busy, timing.comm, timing.idle))
+        designs = np.ascontiguousarray(timing.designs, dtype=np.int64)
+        n = t.nbytes + designs.nbytes
+        self._queue_head(_RECORD.pack(TIMING, n), t, designs, size=n)
 
     def append_migration_rng(self, row: int, state: bytes) -> None:
         self._call("append_migration_rng", row, state)
@@ -257,12 +281,17 @@ class WriterProcess:
     def set_best(self, **values) -> None:
         self._call("set_best", **values)
 
+    def set_best_from_row(self, island: int, index: int, generation: int, feasible: bool) -> None:
+        """``set_best`` with design ``index`` of the row last queued for ``island``."""
+        n = _BEST.size - _RECORD.size
+        self._queue_head(_BEST.pack(BEST, n, island, index, generation, feasible), size=0)
+
     def set_attr(self, key: str, value) -> None:
         self._call("set_attr", key, value)
 
     def commit(self, generations: int) -> None:
         """Commit generation ``generations``; waits only for the one before it."""
-        self._queue_record(COMMIT, _COMMIT.pack(generations))
+        self._queue_head(_COMMIT.pack(COMMIT, _COMMIT.size - _RECORD.size, generations), size=0)
         self._flush()
         self._answers(keep=1)
 
@@ -297,17 +326,21 @@ def _decode(code: int, body: memoryview) -> tuple:
     """A record as ``(op, args, kwargs)`` of a ``RunWriter`` method."""
     if code == PICKLED:
         return pickle.loads(body)
+    skip = _RECORD.size  # the record's own head is not in ``body``
     if code == POPULATION:
-        island, row = _ROW.unpack_from(body)
-        return "append_population_packed", (island, row, body[_ROW.size :]), {}
+        island, row = struct.unpack_from("<qq", body)
+        return "append_population_packed", (island, row, body[_ROW.size - skip :]), {}
+    if code == BEST:
+        return "set_best_from_row", struct.unpack_from("<qqq?", body), {}
     if code == TIMING:
-        row, overhead, n = _TIMING.unpack_from(body)
-        f = np.frombuffer(body, np.float64, count=3 * n, offset=_TIMING.size)
-        designs = np.frombuffer(body, np.int64, count=n, offset=_TIMING.size + 24 * n)
-        timing = SimpleNamespace(busy=f[:n], comm=f[n : 2 * n], idle=f[2 * n :], designs=designs)
-        return "append_timing", (row, timing, overhead), {}
+        n = (len(body) - 16) // 32  # row and overhead, then busy, comm, idle and designs
+        f = np.frombuffer(body, np.float64, count=2 + 3 * n)
+        designs = np.frombuffer(body, np.int64, count=n, offset=8 * (2 + 3 * n))
+        timing = SimpleNamespace(busy=f[2 : 2 + n], comm=f[2 + n : 2 + 2 * n], idle=f[2 + 2 * n :])
+        timing.designs = designs
+        return "append_timing", (int(f[0]), timing, float(f[1])), {}
     if code == COMMIT:
-        return "commit", _COMMIT.unpack_from(body), {}
+        return "commit", struct.unpack_from("<q", body), {}
     raise RunLogError(f"unknown record {code} from the run's process")
 
 
@@ -321,6 +354,7 @@ def _serve(rfd: int, wfd: int) -> int:
         os.nice(NICENESS)
     except OSError:
         pass
+    unbind()
     writer = None
     error = None  # the first failure's traceback, until it is answered
     failed = False  # after a failure only set_status and close are still tried
