@@ -2,8 +2,9 @@
 
 Protocol (all messages float64 arrays except errors):
 
-* task, master -> worker, tag TASK: ``[start, count, part, designs (count x n_var) ...]``
-  (``part`` -1: the whole analysis; else one part of it, see below)
+* task, master -> worker, tag TASK: ``[batch, start, count, part, designs (count x n_var)
+  ...]`` (``batch``: the master's ``analyse`` call it belongs to; ``part`` -1: the whole
+  analysis, else one part of it, see below)
 * result, worker -> master, tag RESULT: ``[start, count, busy_s, comm_s, part, rows ...]``
   with one row ``(objective, g_1..g_m, peak_1..peak_p, diverged)`` per design, or for a
   part the rows of ``problem.evaluate_part``
@@ -23,9 +24,12 @@ workers, so a worker never waits for the master to finish a block; cheaper block
 run on the master's thread, between probes. Chunks go to whoever is free, so a slow or
 oversubscribed rank simply takes fewer. A problem whose analysis falls into
 independent parts (``n_parts``, ``evaluate_part``, ``combine``: the suspension's two
-road profiles) has the generation's last chunk handed out one part a task, so the end
-of a generation waits for half a block instead of a whole one. ``chunking = "static"`` gives
-each rank one balanced slice instead (the master ``master_share`` of a
+road profiles) has the generation's last chunks (one a rank) handed out one part a
+task, so the end of a generation waits for half a block instead of a whole one. While
+the master's block runs, the master looks for results every 0.2 ms only while a worker
+may run dry (it holds no spare task and there is work to give it), else every 1 ms or
+20 ms: each look takes time from the block on the master's core. ``chunking =
+"static"`` gives each rank one balanced slice instead (the master ``master_share`` of a
 worker's), the cheapest in messages when ranks are equal. Results are placed by
 index and the kernel's result does not depend on its batch, so any split gives
 bitwise the same evaluation.
@@ -59,6 +63,8 @@ PREFETCH = 2
 # the master's chunks go to a helper thread when a block takes at least this long
 THREAD_SECONDS = 0.002
 THREAD_POLL_SECONDS = 2e-4  # how often the master looks for results meanwhile
+RELAXED_POLL_SECONDS = 1e-3  # ... while every worker holds a spare task
+LAST_POLL_SECONDS = 0.02  # ... when there is nothing left to hand out
 
 
 class RemoteError(RuntimeError):
@@ -154,7 +160,7 @@ class MasterWorkerEvaluator:
         # the designs the kernel analyses together: chunks are whole multiples of it
         self._lanes = int(getattr(problem, "lanes", LANES))
         self.sent = 0  # designs sent to workers, over the run
-        self.split_chunks = 0  # last chunks handed out one part a task, over the run
+        self.split_chunks = 0  # chunks handed out one part a task, over the run
         self.batches = 0  # analyse() calls so far; each task carries its batch's number
         # a batch whose analyses would take less than this runs on the master alone:
         # messages and waking the workers would cost more than they save
@@ -227,7 +233,7 @@ class MasterWorkerEvaluator:
         # cheaper ones the hand-off, the extra task and the merge cost more than they save
         costly = spd is not None and spd * self._lanes >= THREAD_SECONDS
         split = parts > 1 and self.n_ranks > 1 and not static and costly
-        pending: deque = deque()  # the last chunk's part tasks not yet handed out
+        pending: deque = deque()  # a split chunk's part tasks not yet handed out
         partials: dict[int, dict[int, np.ndarray]] = {}  # start -> part -> rows
 
         def take(cap: int | None = None) -> tuple[int, int, int]:
@@ -235,8 +241,9 @@ class MasterWorkerEvaluator:
             if pending:
                 return pending.popleft()
             c = self._guided(n - next_row, cap)
-            if split and n - next_row <= self._lanes:  # the last chunk: one task a part
-                c = n - next_row
+            # the last chunks, one a rank: one task a part, so that no rank is left with
+            # a whole block when the others are done
+            if split and n - next_row <= self._lanes * self.n_ranks:
                 self.split_chunks += 1
                 pending.extend((next_row, c, part) for part in range(1, parts))
                 chunk = (next_row, c, 0)
@@ -363,7 +370,15 @@ class MasterWorkerEvaluator:
                     start(take(cap=self._lanes))
                     continue
             if running:
-                wait([running[0][1]], timeout=THREAD_POLL_SECONDS)
+                # the master's core runs its block: look at the workers often only when
+                # one may run dry (no spare task) and there is work to give it; each
+                # look takes time from the block
+                if next_row < n or pending:
+                    dry = any(len(q) < PREFETCH for q in outstanding.values())
+                    timeout = THREAD_POLL_SECONDS if dry else RELAXED_POLL_SECONDS
+                else:
+                    timeout = LAST_POLL_SECONDS  # nothing to hand out: wait for the block
+                wait([running[0][1]], timeout=timeout)
             elif any(outstanding.values()):
                 _poll(self.comm, MPI.ANY_SOURCE, MPI.ANY_TAG, status)
         if dropping:
