@@ -430,9 +430,7 @@ def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) ->
         try:
             if fault is not None:
                 fault(batch)
-            t1 = time.perf_counter()
-            result = _analyse_task(problem, buf[4:].reshape(c, n_var), part)
-            busy = time.perf_counter() - t1
+            result, busy = _timed_task(problem, buf[4:].reshape(c, n_var), part)
             out = np.empty(5 + result.size)
             out[0], out[1], out[2], out[3], out[4] = s, c, busy, comm_s, part
             out[5:] = result.ravel()

@@ -16,14 +16,16 @@ feeds it:
   ``failed`` (unless an ending status was already set), closes it and says so
   on standard error. The file is clean, readable and can be resumed.
 
-Messages are length-prefixed pickles: a list of ``(op, args, kwargs)`` one
-way, an ``(ok, error)`` answer to each list the other. Writes are queued and
-go with the next ``commit`` as one message (one pickle and one pipe write a
-generation); ``WriterProcess`` waits for the answer to commit ``g - 1`` before
-it sends commit ``g``: at most one generation is ever on its way, as with a
-writer in the same process. The first error in the child is kept and
-returned at the next answered call, where it is raised as ``RunLogError`` with
-the child's traceback; later writes are skipped.
+Messages are length-prefixed frames of records, each a code and a length: a
+population row (packed by ``packing.RowPacker``), a timing row, the best design as
+its index in a row, a commit, or a pickled ``(op, args, kwargs)`` for the rest;
+the child answers each frame with ``ok`` or a pickled traceback. Writes are queued
+and go with the next ``commit`` as one frame (one pipe write a generation);
+``WriterProcess`` waits for the answer to commit ``g - 1`` before it sends commit
+``g``: at most one generation is ever on its way, as with a writer in the same
+process. The first error in the child is kept and returned at the next answered
+call, where it is raised as ``RunLogError`` with the child's traceback; later
+writes are skipped.
 """
 
 from __future__ import annotations
@@ -44,12 +46,16 @@ import numpy as np
 
 from .hdf5 import RunLogError
 
-PROFILE = bool(os.environ.get("DISTGA_PROF"))
 _FRAME = struct.Struct("<Q")  # a message's length
 _RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
-_ROW = struct.Struct("<BQqq")  # a population row's record: code, length, island, row
-_BEST = struct.Struct("<BQqqq?")  # code, length, island, index in the row, generation, feasible
-_COMMIT = struct.Struct("<BQq")  # code, length, generations
+# the fixed fields that open a record's body, and the record's head with them
+_ROW_BODY = struct.Struct("<qq")  # a population row: island, row
+_BEST_BODY = struct.Struct("<qqq?")  # island, index in the row, generation, feasible
+_COMMIT_BODY = struct.Struct("<q")  # generations
+_ROW, _BEST, _COMMIT = (
+    struct.Struct(_RECORD.format + body.format[1:])
+    for body in (_ROW_BODY, _BEST_BODY, _COMMIT_BODY)
+)
 PICKLED, POPULATION, TIMING, COMMIT, BEST = range(5)
 _OK = b"ok"  # the answer to a message that went well; otherwise the pickled traceback
 _IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
@@ -156,7 +162,7 @@ class WriterProcess:
     ``create(path, attrs, **shapes)`` or ``reopen(path)`` opens the file (and
     raises the child's error there, before any generation); then
     ``append_population``, ``append_timing``, ``append_migrations``,
-    ``append_migration_rng``, ``set_best`` and ``set_attr`` queue writes,
+    ``append_migration_rng``, ``set_best_from_row`` and ``set_attr`` queue writes,
     ``commit(g)`` makes them generation ``g``, ``set_status`` and ``close``
     wait for everything before them.
     """
@@ -187,10 +193,6 @@ class WriterProcess:
         self._packer = RowPacker()
 
     # -- the channel --------------------------------------------------------
-    def _queue_record(self, code: int, body: bytes) -> None:
-        """Queue a record whose body is ``body``."""
-        self._queue_head(_RECORD.pack(code, len(body)), body, size=len(body))
-
     def _queue_head(self, head: bytes, *body, size: int) -> None:
         """Queue a record: ``head`` (its code and length first) and the buffers ``body``
         (bytes or contiguous arrays, ``size`` bytes in all)."""
@@ -202,7 +204,8 @@ class WriterProcess:
 
     def _call(self, op: str, *args, reply: bool = False, **kwargs) -> None:
         """Queue ``RunWriter.op(*args, **kwargs)``; an answered call sends the queue."""
-        self._queue_record(PICKLED, pickle.dumps((op, args, kwargs), pickle.HIGHEST_PROTOCOL))
+        body = pickle.dumps((op, args, kwargs), pickle.HIGHEST_PROTOCOL)
+        self._queue_head(_RECORD.pack(PICKLED, len(body)), body, size=len(body))
         if reply:
             self._flush()
 
@@ -261,7 +264,7 @@ class WriterProcess:
         """Queue a row of population ``island`` (the per-generation datasets' values)."""
         wide, narrow, state = body = self._packer.pack(island, data)
         size = wide.nbytes + narrow.nbytes + len(state)
-        n = size + _ROW.size - _RECORD.size
+        n = _ROW_BODY.size + size
         self._queue_head(_ROW.pack(POPULATION, n, island, row), *body, size=size)
 
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
@@ -278,12 +281,9 @@ class WriterProcess:
         if records:
             self._call("append_migrations", records)
 
-    def set_best(self, **values) -> None:
-        self._call("set_best", **values)
-
     def set_best_from_row(self, island: int, index: int, generation: int, feasible: bool) -> None:
-        """``set_best`` with design ``index`` of the row last queued for ``island``."""
-        n = _BEST.size - _RECORD.size
+        """The best design: design ``index`` of the row last queued for ``island``."""
+        n = _BEST_BODY.size
         self._queue_head(_BEST.pack(BEST, n, island, index, generation, feasible), size=0)
 
     def set_attr(self, key: str, value) -> None:
@@ -291,7 +291,7 @@ class WriterProcess:
 
     def commit(self, generations: int) -> None:
         """Commit generation ``generations``; waits only for the one before it."""
-        self._queue_head(_COMMIT.pack(COMMIT, _COMMIT.size - _RECORD.size, generations), size=0)
+        self._queue_head(_COMMIT.pack(COMMIT, _COMMIT_BODY.size, generations), size=0)
         self._flush()
         self._answers(keep=1)
 
@@ -326,12 +326,11 @@ def _decode(code: int, body: memoryview) -> tuple:
     """A record as ``(op, args, kwargs)`` of a ``RunWriter`` method."""
     if code == PICKLED:
         return pickle.loads(body)
-    skip = _RECORD.size  # the record's own head is not in ``body``
     if code == POPULATION:
-        island, row = struct.unpack_from("<qq", body)
-        return "append_population_packed", (island, row, body[_ROW.size - skip :]), {}
+        island, row = _ROW_BODY.unpack_from(body)
+        return "append_population_packed", (island, row, body[_ROW_BODY.size :]), {}
     if code == BEST:
-        return "set_best_from_row", struct.unpack_from("<qqq?", body), {}
+        return "set_best_from_row", _BEST_BODY.unpack_from(body), {}
     if code == TIMING:
         n = (len(body) - 16) // 32  # row and overhead, then busy, comm, idle and designs
         f = np.frombuffer(body, np.float64, count=2 + 3 * n)
@@ -340,7 +339,7 @@ def _decode(code: int, body: memoryview) -> tuple:
         timing.designs = designs
         return "append_timing", (int(f[0]), timing, float(f[1])), {}
     if code == COMMIT:
-        return "commit", struct.unpack_from("<q", body), {}
+        return "commit", _COMMIT_BODY.unpack_from(body), {}
     raise RunLogError(f"unknown record {code} from the run's process")
 
 
