@@ -25,7 +25,6 @@ from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
 from .problems import Evaluation, make_problem
 from .runlog import RunReader, WriterProcess, repair
-from .runlog.packing import warm_up as packing_warm_up
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 
@@ -356,7 +355,6 @@ def warm_up_loops(runner) -> float:
     """Compile or load the GA's and the cache's loops for ``runner``'s job; seconds taken."""
     t0 = time.perf_counter()
     ga_warm_up(runner.config, runner.encoding, runner.fitness_config)
-    packing_warm_up()
     p = runner.problem
     cache_warm_up(p.n_constraints, p.n_peaks, runner.encoding.length)
     return time.perf_counter() - t0

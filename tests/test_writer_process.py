@@ -11,6 +11,7 @@ import pytest
 
 from distga.evaluators.serial import RankTiming
 from distga.runlog import RunLogError, RunReader, WriterProcess
+from distga.runlog.service import LAG
 
 SHAPES = dict(
     n_islands=1, population=4, genome_length=6, n_var=2, n_constraints=6, n_peaks=2, n_ranks=2
@@ -86,13 +87,39 @@ def test_a_write_error_is_raised_once_with_the_childs_traceback(tmp_path):
     bad = _row(2)
     bad["genomes"] = np.zeros((5, 6), np.uint8)  # a row of the wrong size
     w.append_population(0, 2, bad)
-    w.commit(3)  # sent; its answer is read at the next commit
+    w.commit(3)  # sent; its answer is read once LAG more commits are on their way
     with pytest.raises(RunLogError, match="(?s)Traceback.*holds 970 bytes"):
-        w.commit(4)
+        for g in range(4, 5 + LAG):
+            w.commit(g)
+    assert g == 3 + LAG  # raised at the first commit that waits for commit 3's answer
+    w.commit(g + 1)  # raised once: later calls go on (and are skipped by the child)
     w.set_status("failed", "bad row")
     w.close()
     with RunReader(out) as r:
         assert r.generations == 2 and r.status == "failed"
+
+
+def test_messages_that_wait_are_written_together_up_to_a_bad_row(tmp_path):
+    # the child is stopped while rank 0 sends: it then finds every message waiting at
+    # once and writes them as one batch, with the one commit for the good generations
+    out = tmp_path / "b.h5"
+    w = WriterProcess().create(out, {"job": "x"}, **SHAPES)
+    os.kill(w._proc.pid, signal.SIGSTOP)
+    try:
+        _write(w, LAG - 1)
+        bad = _row(LAG - 1)
+        bad["designs"] = np.zeros((4, 3))
+        w.append_population(0, LAG - 1, bad)
+        w.commit(LAG)  # LAG commits unanswered: nothing waits yet
+        w.set_status("failed", "bad row")
+    finally:
+        os.kill(w._proc.pid, signal.SIGCONT)
+    with pytest.raises(RunLogError, match="(?s)Traceback.*holds"):
+        w.close()
+    with RunReader(out) as r:
+        assert r.generations == LAG - 1 and r.status == "failed"
+        for g in range(LAG - 1):
+            assert np.array_equal(r.population()["designs"][g], _row(g)["designs"])
 
 
 def test_creating_over_an_existing_file_fails_with_the_path(tmp_path):
@@ -128,7 +155,7 @@ FEEDER = textwrap.dedent(
     w = WriterProcess().create({out!r}, {{"job": "x"}}, **SHAPES)
     _write(w, 3)
     w.append_population(0, 3, _row(3))  # never committed
-    w.commit(3)  # waits for commit 2, so commit 3 is on its way when we die
+    w.commit(3)  # on its way (with others, unanswered) when we die
     os.kill(os.getpid(), signal.SIGKILL)
     """
 )

@@ -89,30 +89,6 @@ def share_of(genomes, row):
 
 
 @njit(cache=True)
-def cross_and_mutate(parents, cross_draws, probability, cuts, flips, rate):
-    """One-point crossover of consecutive pairs, then bit-flip mutation of the children."""
-    return apply_mutation(apply_crossover(parents, cross_draws < probability, cuts), flips, rate)
-
-
-@njit(cache=True)
-def rank_breed(genomes, fitness, cum, spins, cross_draws, probability, cuts, flips, rate):
-    """One generation of children by rank roulette, one-point crossover and mutation.
-
-    The same arithmetic as ``rank_selection`` then ``cross_and_mutate``: the pool is
-    ``order[min(searchsorted(cum, spin * cum[-1], "right"), n - 1)]`` with ``order``
-    the stable ranking of ``fitness`` from best to worst.
-    """
-    n = fitness.shape[0]
-    order = np.argsort(-fitness, kind="mergesort")
-    total = cum[-1]
-    pool = np.empty((spins.shape[0], genomes.shape[1]), dtype=genomes.dtype)
-    for i in range(spins.shape[0]):
-        r = np.searchsorted(cum, spins[i] * total, side="right")
-        pool[i] = genomes[order[min(r, n - 1)]]
-    return cross_and_mutate(pool, cross_draws, probability, cuts, flips, rate)
-
-
-@njit(cache=True)
 def decode_values(genomes, lower, upper, bits, gray):
     """(n, n_var) designs ``lower + (upper - lower) * (level / (2**bits - 1))`` of genomes."""
     n_var = lower.shape[0]
@@ -180,10 +156,13 @@ def _bounded(next_uint32, state, span):
 
 
 @njit(cache=True)
-def _pair_and_flip_draws(next_double, next_uint32, state, n, length):
-    """The crossover draws ``rng.random(n // 2)``, the cuts ``rng.integers(1, length,
-    n // 2)`` (zeros without a draw for one-site genomes) and the mutation draws
-    ``rng.random((n, length))``, in that order."""
+def _cross_and_mutate_drawing(next_double, next_uint32, state, pool, probability, rate):
+    """One-point crossover of consecutive pairs of ``pool``, then bit-flip mutation, in
+    place. The draws are ``rng.random(n // 2)`` (which pairs cross), ``rng.integers(1,
+    length, n // 2)`` (the cuts; zeros without a draw for one-site genomes) and
+    ``rng.random((n, length))`` (a site flips below ``rate``), in that order; the
+    mutation draws are compared as they are made, site by site in C order."""
+    n, length = pool.shape
     n_pairs = n // 2
     cross = np.empty(n_pairs)
     _uniforms(next_double, state, cross)
@@ -191,25 +170,44 @@ def _pair_and_flip_draws(next_double, next_uint32, state, n, length):
     if length > 1:
         for p in range(n_pairs):
             cuts[p] = 1 + _bounded(next_uint32, state, length - 2)
-    flips = np.empty((n, length))
-    _uniforms(next_double, state, flips)
-    return cross, cuts, flips
+    for p in range(n_pairs):
+        if cross[p] < probability:
+            a, b = 2 * p, 2 * p + 1
+            for s in range(cuts[p], length):
+                t = pool[a, s]
+                pool[a, s] = pool[b, s]
+                pool[b, s] = t
+    for i in range(n):
+        for s in range(length):
+            if next_double(state) < rate:
+                pool[i, s] ^= 1
+    return pool
 
 
 @njit(cache=True)
 def rank_breed_drawing(
     next_double, next_uint32, state, genomes, fitness, cum, n, probability, rate
 ):
-    """``rank_breed`` with its draws (spins, crossover, cuts, mutation) made here."""
+    """One generation of children by rank roulette, one-point crossover and mutation,
+    drawing as ``rank_selection`` (``rng.random(n)`` spins), then as
+    ``one_point_crossover`` and ``bit_flip_mutation``: the pool is
+    ``order[min(searchsorted(cum, spin * cum[-1], "right"), n - 1)]`` with ``order``
+    the stable ranking of ``fitness`` from best to worst."""
     spins = np.empty(n)
     _uniforms(next_double, state, spins)
-    cross, cuts, flips = _pair_and_flip_draws(next_double, next_uint32, state, n, genomes.shape[1])
-    return rank_breed(genomes, fitness, cum, spins, cross, probability, cuts, flips, rate)
+    m = fitness.shape[0]
+    order = np.argsort(-fitness, kind="mergesort")
+    total = cum[-1]
+    pool = np.empty((n, genomes.shape[1]), dtype=genomes.dtype)
+    for i in range(n):
+        r = np.searchsorted(cum, spins[i] * total, side="right")
+        pool[i] = genomes[order[min(r, m - 1)]]
+    return _cross_and_mutate_drawing(next_double, next_uint32, state, pool, probability, rate)
 
 
 @njit(cache=True)
 def cross_and_mutate_drawing(next_double, next_uint32, state, parents, probability, rate):
-    """``cross_and_mutate`` of a drawn pool, with its draws made here."""
-    n, length = parents.shape
-    cross, cuts, flips = _pair_and_flip_draws(next_double, next_uint32, state, n, length)
-    return cross_and_mutate(parents, cross, probability, cuts, flips, rate)
+    """Crossover and mutation of a drawn pool (a copy), with their draws made here."""
+    return _cross_and_mutate_drawing(
+        next_double, next_uint32, state, parents.copy(), probability, rate
+    )

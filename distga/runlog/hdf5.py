@@ -62,7 +62,7 @@ _TIMING = ("rank_busy", "rank_comm", "rank_idle", "rank_designs")
 _MIGRATION_FIELDS = ("generation", "source", "target", "objective")
 
 
-# the order of a packed population row (``packing.RowPacker``): the 8-byte fields,
+# the order of a population row's fields on their way to the writer process: the 8-byte fields,
 # then the 1-byte ones, then the RNG state, so that every field is aligned
 PACKED_ORDER = (
     "designs",
@@ -96,16 +96,21 @@ class _Rows:
     The extent grows in blocks of ``BLOCK`` rows (an extent change is a metadata
     update, as costly as the write itself); rows past the commit marker are not
     part of the run, and ``trim`` cuts the extent to the committed rows at close.
+    A row that is a whole unfiltered chunk is written as that chunk (no selection,
+    no chunk cache, so the commit's flush has nothing of it left to write); the
+    others go through a selection with the memory type made once.
     """
 
     BLOCK = 64
-    __slots__ = ("ds", "tail", "dtype", "mspace", "fspace", "length", "zeros", "count")
+    __slots__ = ("ds", "tail", "dtype", "mtype", "mspace", "fspace", "length", "zeros", "count")
 
     def __init__(self, ds: h5py.Dataset) -> None:
         self.ds = ds
         self.tail = ds.shape[1:]
         self.dtype = ds.dtype
-        self.mspace = h5py.h5s.create_simple((1, *self.tail))
+        self.mtype = h5py.h5t.py_create(self.dtype)
+        whole = ds.chunks == (1, *self.tail) and ds.id.get_create_plist().get_nfilters() == 0
+        self.mspace = None if whole else h5py.h5s.create_simple((1, *self.tail))
         self.length = ds.shape[0]
         self.fspace = ds.id.get_space()
         self.zeros = (0,) * len(self.tail)
@@ -117,9 +122,12 @@ class _Rows:
             self.length = (row // self.BLOCK + 1) * self.BLOCK
             dsid.set_extent((self.length, *self.tail))
             self.fspace = dsid.get_space()
-        self.fspace.select_hyperslab((row, *self.zeros), (1, *self.tail))
         arr = np.ascontiguousarray(value, dtype=self.dtype).reshape((1, *self.tail))
-        dsid.write(self.mspace, self.fspace, arr)
+        if self.mspace is None:
+            dsid.write_direct_chunk((row, *self.zeros), arr)
+            return
+        self.fspace.select_hyperslab((row, *self.zeros), (1, *self.tail))
+        dsid.write(self.mspace, self.fspace, arr, mtype=self.mtype)
 
     def trim(self, rows: int) -> None:
         if self.length != rows:
@@ -209,7 +217,7 @@ class RunWriter:
                     name,
                     shape=(0, *tail),
                     maxshape=(None, *tail),
-                    chunks=(64,) if not tail else (1, *tail),
+                    chunks=(1, *tail),
                     dtype=dtype,
                     compression=comp,
                 )
@@ -219,11 +227,11 @@ class RunWriter:
                 name,
                 shape=(0, n_ranks),
                 maxshape=(None, n_ranks),
-                chunks=(64, n_ranks),
+                chunks=(1, n_ranks),
                 dtype=np.int64 if name == "rank_designs" else np.float64,
             )
         t.create_dataset(
-            "master_overhead", shape=(0,), maxshape=(None,), chunks=(64,), dtype=np.float64
+            "master_overhead", shape=(0,), maxshape=(None,), chunks=(1,), dtype=np.float64
         )
         b = f.create_group("best")
         b.create_dataset("design", data=np.full(n_var, np.nan))
@@ -270,7 +278,7 @@ class RunWriter:
         self._timing_rows = {name: _Rows(ds) for name, ds in self.timing.items()}
         if "migration_rng_state" in f:
             self._timing_rows["migration_rng_state"] = _Rows(f["migration_rng_state"])
-        self._best = {name: ds for name, ds in self.best.items()}
+        self._best = {name: (ds, h5py.h5t.py_create(ds.dtype)) for name, ds in self.best.items()}
         self._marker = None  # opened after the switch to SWMR, which refuses open attributes
         self._last_rows: dict[int, dict] = {}  # island -> its last appended row's fields
 
@@ -340,8 +348,9 @@ class RunWriter:
 
     def set_best(self, **values) -> None:
         for k, v in values.items():
-            ds = self._best[k]
-            ds.id.write(h5py.h5s.ALL, h5py.h5s.ALL, np.ascontiguousarray(v, dtype=ds.dtype))
+            ds, mtype = self._best[k]
+            arr = np.ascontiguousarray(v, dtype=ds.dtype)
+            ds.id.write(h5py.h5s.ALL, h5py.h5s.ALL, arr, mtype=mtype)
 
     def commit(self, generations: int) -> None:
         """Flush the generation's data, then bump the ``generations`` marker and flush again.
@@ -359,12 +368,24 @@ class RunWriter:
     def set_status(self, status: str, stop_reason: str = "", flush: bool = True) -> None:
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}")
-        self.f.attrs["status"] = status
-        self.f.attrs["stop_reason"] = stop_reason
+        self._set_text("status", status)
+        self._set_text("stop_reason", stop_reason)
         if flush:
             self.f.flush()
 
     def set_attr(self, key: str, value) -> None:
+        self.f.attrs[key] = value
+
+    def _set_text(self, key: str, value: str) -> None:
+        """Overwrite the text attribute ``key`` in place (a new one through ``attrs``,
+        which deletes and writes it again: several times the metadata work)."""
+        name = key.encode()
+        if h5py.h5a.exists(self.f.id, name):
+            attr = h5py.h5a.open(self.f.id, name)
+            ftype = attr.get_type()
+            if isinstance(ftype, h5py.h5t.TypeStringID) and ftype.is_variable_str():
+                attr.write(np.array(value, dtype=h5py.string_dtype()))
+                return
         self.f.attrs[key] = value
 
     def close(self) -> None:

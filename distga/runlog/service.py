@@ -17,7 +17,7 @@ feeds it:
   on standard error. The file is clean, readable and can be resumed.
 
 Messages are length-prefixed frames of records, each a code and a length: a
-population row (packed by ``packing.RowPacker``), a timing row, the best design as
+population row (its fields' buffers in ``hdf5.PACKED_ORDER``), a timing row, the best design as
 its index in a row, a commit, or a pickled ``(op, args, kwargs)`` for the rest;
 the child answers each frame with ``ok`` or a pickled traceback. Writes are queued
 and go with the next ``commit`` as one frame (one pipe write a generation);
@@ -33,6 +33,7 @@ from __future__ import annotations
 import atexit
 import os
 import pickle
+import select
 import signal
 import socket
 import struct
@@ -44,7 +45,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .hdf5 import RunLogError
+from .hdf5 import PACKED_ORDER, RNG_BYTES, RunLogError
 
 _FRAME = struct.Struct("<Q")  # a message's length
 _RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
@@ -57,10 +58,28 @@ _ROW, _BEST, _COMMIT = (
     for body in (_ROW_BODY, _BEST_BODY, _COMMIT_BODY)
 )
 PICKLED, POPULATION, TIMING, COMMIT, BEST = range(5)
+# a population row's fields in ``PACKED_ORDER``: the float64 arrays, five scalars
+# (three int64, two float64), the uint8 arrays (diverged as 0 or 1, genomes), the RNG state
+_WIDE_ARRAYS = PACKED_ORDER[:5]
+_ROW_SCALAR_KEYS = PACKED_ORDER[5:10]
+_ROW_SCALARS = struct.Struct("<qqqdd")
+_NARROW_ARRAYS = PACKED_ORDER[10:12]
+_ROW_TAIL = _ROW_SCALARS.size + RNG_BYTES
+assert PACKED_ORDER[12:] == ("rng_state",)
 _OK = b"ok"  # the answer to a message that went well; otherwise the pickled traceback
 _IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
 NICENESS = 5  # the writer yields the cores to busy ranks; it needs about 2 % of one
 POSTMORTEM_SECONDS = 30  # the child's limit for closing a file whose feeder died
+LAG = 3  # commits rank 0 may send before the oldest is answered (it waits beyond that)
+BATCH_FRAMES = 16  # at most this many waiting messages go with one commit
+# the records that only add rows to the generation being committed
+_ROW_OPS = (
+    "append_population_packed",
+    "set_best_from_row",
+    "append_timing",
+    "append_migration_rng",
+    "append_migrations",
+)
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -188,9 +207,6 @@ class WriterProcess:
         self._inbox = bytearray()  # answer bytes read but not yet used
         self._closed = False
         self.path = None
-        from .packing import RowPacker  # numba: the run's process only
-
-        self._packer = RowPacker()
 
     # -- the channel --------------------------------------------------------
     def _queue_head(self, head: bytes, *body, size: int) -> None:
@@ -261,9 +277,20 @@ class WriterProcess:
 
     # -- the RunWriter interface ---------------------------------------------
     def append_population(self, island: int, row: int, data: dict) -> None:
-        """Queue a row of population ``island`` (the per-generation datasets' values)."""
-        wide, narrow, state = body = self._packer.pack(island, data)
-        size = wide.nbytes + narrow.nbytes + len(state)
+        """Queue a row of population ``island`` (the per-generation datasets' values).
+
+        The fields go as they are, each array one buffer (no copy before the pipe), in
+        ``PACKED_ORDER``: the 8-byte fields first, so every field in the record is
+        aligned; the child checks the size against its datasets' shapes.
+        """
+        wide = [np.ascontiguousarray(data[k], dtype=np.float64) for k in _WIDE_ARRAYS]
+        scalars = _ROW_SCALARS.pack(*(data[k] for k in _ROW_SCALAR_KEYS))
+        narrow = [np.ascontiguousarray(data[k], dtype=np.uint8) for k in _NARROW_ARRAYS]
+        state = data["rng_state"]
+        if len(state) > RNG_BYTES:
+            raise RunLogError(f"rng_state: {len(state)} bytes, more than the {RNG_BYTES} it holds")
+        body = [*wide, scalars, *narrow, state.ljust(RNG_BYTES, b"\0")]
+        size = sum(a.nbytes for a in wide) + sum(a.nbytes for a in narrow) + _ROW_TAIL
         n = _ROW_BODY.size + size
         self._queue_head(_ROW.pack(POPULATION, n, island, row), *body, size=size)
 
@@ -290,10 +317,11 @@ class WriterProcess:
         self._call("set_attr", key, value)
 
     def commit(self, generations: int) -> None:
-        """Commit generation ``generations``; waits only for the one before it."""
+        """Commit generation ``generations``; waits only while ``LAG`` commits before it
+        are unanswered."""
         self._queue_head(_COMMIT.pack(COMMIT, _COMMIT_BODY.size, generations), size=0)
         self._flush()
-        self._answers(keep=1)
+        self._answers(keep=LAG)
 
     def set_status(self, status: str, stop_reason: str = "") -> None:
         """Set the run's status; it goes with the next commit or ``close``."""
@@ -343,6 +371,11 @@ def _decode(code: int, body: memoryview) -> tuple:
     raise RunLogError(f"unknown record {code} from the run's process")
 
 
+def _readable(fd: int) -> bool:
+    """Whether ``fd`` has input waiting (or its end)."""
+    return bool(select.select([fd], [], [], 0)[0])
+
+
 def _serve(rfd: int, wfd: int) -> int:
     """The child's loop: apply each message's records, answer each message."""
     from .hdf5 import RunWriter
@@ -358,37 +391,70 @@ def _serve(rfd: int, wfd: int) -> int:
     error = None  # the first failure's traceback, until it is answered
     failed = False  # after a failure only set_status and close are still tried
     status = "running"
-    while True:
+    ended = False  # the feeding process died without closing
+    while not ended:
         frame = _read_frame(rfd)
-        if frame is None:  # the feeding process died without closing
+        if frame is None:
             break
-        ops = [_decode(code, body) for code, body in _records(frame)]
-        for i, (op, args, kwargs) in enumerate(ops):
-            if failed and (writer is None or op not in ("set_status", "close")):
-                continue
+        # the messages already waiting go together, with one commit (one pair of
+        # flushes) for their generations: a writer that fell behind catches up
+        frames = [frame]
+        while len(frames) < BATCH_FRAMES and _readable(rfd):
+            frame = _read_frame(rfd)
+            if frame is None:
+                ended = True
+                break
+            frames.append(frame)
+        commit = None  # the last generation committed in these messages, not yet made
+        answers = []
+        for frame in frames:
+            ops = [_decode(code, body) for code, body in _records(frame)]
+            for i, (op, args, kwargs) in enumerate(ops):
+                if failed and (writer is None or op not in ("set_status", "close")):
+                    continue
+                try:
+                    if op == "commit":
+                        commit = args[0]
+                        continue
+                    if commit is not None and op not in _ROW_OPS:
+                        w, commit = commit, None
+                        writer.commit(w)
+                    if op == "create":
+                        path, attrs = args
+                        writer = RunWriter(path, {**attrs, "writer": writer_identity()}, **kwargs)
+                    elif op == "reopen":
+                        writer = RunWriter.reopen(*args, attrs={"writer": writer_identity()})
+                    elif op == "set_status":
+                        closing = i + 1 < len(ops) and ops[i + 1][0] == "close"
+                        writer.set_status(*args, flush=not closing)  # close flushes anyway
+                        status = args[0]
+                    elif op == "close":
+                        if writer is not None:
+                            w, writer = writer, None
+                            w.close()
+                    else:
+                        getattr(writer, op)(*args, **kwargs)
+                except BaseException:
+                    if not failed:
+                        error, failed = traceback.format_exc(), True
+                    if commit is not None and writer is not None:  # keep what was complete
+                        w, commit = commit, None
+                        try:
+                            writer.commit(w)
+                        except BaseException:
+                            pass
+            answers.append(_OK if error is None else pickle.dumps(error))
+            error = None  # each failure is raised once, at the first answer after it
+            if ops and ops[-1][0] == "close":
+                ended = True
+        if commit is not None and writer is not None:
             try:
-                if op == "create":
-                    path, attrs = args
-                    writer = RunWriter(path, {**attrs, "writer": writer_identity()}, **kwargs)
-                elif op == "reopen":
-                    writer = RunWriter.reopen(*args, attrs={"writer": writer_identity()})
-                elif op == "set_status":
-                    closing = i + 1 < len(ops) and ops[i + 1][0] == "close"
-                    writer.set_status(*args, flush=not closing)  # close flushes anyway
-                    status = args[0]
-                elif op == "close":
-                    if writer is not None:
-                        w, writer = writer, None
-                        w.close()
-                else:
-                    getattr(writer, op)(*args, **kwargs)
+                writer.commit(commit)
             except BaseException:
-                if not failed:
-                    error, failed = traceback.format_exc(), True
-        answer = _OK if error is None else pickle.dumps(error)
-        _write_all(wfd, _FRAME.pack(len(answer)) + answer)
-        error = None  # each failure is raised once, at the first answer after it
-        if ops and ops[-1][0] == "close":
+                failed = True
+                answers[-1] = pickle.dumps(traceback.format_exc())
+        _write_all(wfd, b"".join(_FRAME.pack(len(a)) + a for a in answers))
+        if writer is None and ended:
             return 0
     if writer is None:
         return 0
