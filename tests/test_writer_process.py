@@ -191,3 +191,20 @@ def test_the_writer_is_not_bound_to_the_core_of_its_rank(tmp_path):
         w.close()
     finally:
         os.sched_setaffinity(0, allowed)
+
+
+def test_the_writer_never_preempts_its_rank_and_its_pipe_holds_the_lag(tmp_path):
+    # woken by a message, a normal child often ran on the sender's core at once and the
+    # sender waited out its HDF5 writes inside the pipe write; SCHED_BATCH never preempts
+    import fcntl
+
+    from distga.runlog.service import PIPE_BYTES
+
+    w = WriterProcess().create(tmp_path / "a.h5", {"job": "x"}, **SHAPES)  # child is up
+    try:
+        assert os.sched_getscheduler(w._proc.pid) == os.SCHED_BATCH
+        with open("/proc/sys/fs/pipe-max-size") as fh:
+            allowed = int(fh.read())
+        assert fcntl.fcntl(w._out, fcntl.F_GETPIPE_SZ) == min(PIPE_BYTES, allowed)
+    finally:
+        w.close()

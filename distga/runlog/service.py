@@ -72,6 +72,7 @@ NICENESS = 5  # the writer yields the cores to busy ranks; it needs about 2 % of
 POSTMORTEM_SECONDS = 30  # the child's limit for closing a file whose feeder died
 LAG = 3  # commits rank 0 may send before the oldest is answered (it waits beyond that)
 BATCH_FRAMES = 16  # at most this many waiting messages go with one commit
+PIPE_BYTES = 1 << 20  # the pipe to the child (Linux's default limit for a user)
 # the records that only add rows to the generation being committed
 _ROW_OPS = (
     "append_population_packed",
@@ -80,6 +81,18 @@ _ROW_OPS = (
     "append_migration_rng",
     "append_migrations",
 )
+
+
+def _widen(fd: int) -> None:
+    """Let the pipe hold ``PIPE_BYTES`` (Linux; elsewhere, or if refused, it keeps its
+    size): ``LAG`` generations then fit in it, so a write waits only for the lag rule,
+    never for a full pipe (the default 64 KiB holds three rows of the paper job)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except (ImportError, AttributeError, OSError):
+        pass
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -123,6 +136,20 @@ def _records(frame: bytes):
         at += _RECORD.size
         yield code, view[at : at + n]
         at += n
+
+
+def batch() -> None:
+    """Run this process under ``SCHED_BATCH``: woken by a message, it never preempts the
+    process that sent it, but waits for a free core or the next scheduler tick.
+
+    A normal process woken from a long sleep is often run at once on the waker's own
+    core, which then waits out the child's HDF5 writes inside its pipe write (0.4-1.2
+    ms a generation measured here, with the other core idle).
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError):  # not Linux: keep the policy
+        pass
 
 
 def unbind() -> None:
@@ -189,6 +216,7 @@ class WriterProcess:
     def __init__(self) -> None:
         _reap()
         to_child, self._out = os.pipe()
+        _widen(self._out)
         self._in, from_child = os.pipe()
         try:
             self._proc = subprocess.Popen(
@@ -386,6 +414,7 @@ def _serve(rfd: int, wfd: int) -> int:
         os.nice(NICENESS)
     except OSError:
         pass
+    batch()
     unbind()
     writer = None
     error = None  # the first failure's traceback, until it is answered
