@@ -74,10 +74,14 @@ def measure(batches=(1, 64, 1024), min_seconds: float = 1.0, starts: bool = True
     return out
 
 
-def run_overhead(job_path: str, runs: int = 5) -> dict:
+def run_overhead(job_path: str, runs: int = 9) -> dict:
     """The paper job's generation loop against its analyses: the non-analysis share.
 
-    Runs the job ``runs`` times in this process (serial, warm) and takes the median run.
+    Runs the job ``runs`` times in this process (serial, warm, after one run that warms
+    caches up). Each run's loop (from before its first generation to its log closed)
+    and analyses (the kernel's time, ``rank_busy``) give its share of everything else;
+    the median run's figures are returned, with the lowest and the highest share (a
+    shared machine's noise lands in the loop, so single runs scatter).
     """
     from .config import load_job
     from .driver import Runner
@@ -94,15 +98,18 @@ def run_overhead(job_path: str, runs: int = 5) -> dict:
             r = Runner(job, ev, path, quiet=True).run()
             with RunReader(path) as log:
                 busy = float(log.timing()["rank_busy"].sum())
-            if i:  # the first run warms caches up
-                rows.append((r.seconds, busy, r.generations))
+            if i:
+                rows.append((1.0 - busy / r.seconds, r.seconds, busy, r.generations))
     rows.sort()
-    loop, busy, gens = rows[len(rows) // 2]
+    share, loop, busy, gens = rows[len(rows) // 2]
     return {
         "loop": loop,
         "analysis": busy,
         "generations": gens,
-        "share": 1.0 - busy / loop,
+        "share": share,
+        "share_low": rows[0][0],
+        "share_high": rows[-1][0],
+        "runs": len(rows),
         "per_generation": (loop - busy) / gens,
     }
 
@@ -123,8 +130,9 @@ def run_bench(batches, min_seconds: float) -> int:
     if os.path.exists(job):  # a source checkout: the GA, cache and log overhead too
         o = run_overhead(job)
         print(
-            f"paper job, serial: generation loop {o['loop']:.3f} s, analyses "
-            f"{o['analysis']:.3f} s, everything else {100 * o['share']:.0f} % "
-            f"({1e6 * o['per_generation']:.0f} us a generation)"
+            f"paper job, serial, median of {o['runs']} runs: generation loop {o['loop']:.3f} s, "
+            f"analyses {o['analysis']:.3f} s, everything else {100 * o['share']:.1f} % "
+            f"({1e6 * o['per_generation']:.0f} us a generation; "
+            f"{100 * o['share_low']:.1f}-{100 * o['share_high']:.1f} % over the runs)"
         )
     return 0
