@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from distga.evaluators.serial import RankTiming
-from distga.runlog import RunLogError, RunReader, WriterProcess
+from distga.runlog import RunLogError, RunReader, WriterProcess, service
 from distga.runlog.service import LAG
 
 SHAPES = dict(
@@ -87,11 +87,11 @@ def test_a_write_error_is_raised_once_with_the_childs_traceback(tmp_path):
     bad = _row(2)
     bad["genomes"] = np.zeros((5, 6), np.uint8)  # a row of the wrong size
     w.append_population(0, 2, bad)
-    w.commit(3)  # sent; its answer is read once LAG more commits are on their way
+    w.commit(3)  # sent; its answer is read when the lag rule next waits
     with pytest.raises(RunLogError, match="(?s)Traceback.*holds 970 bytes"):
         for g in range(4, 5 + LAG):
             w.commit(g)
-    assert g == 3 + LAG  # raised at the first commit that waits for commit 3's answer
+    assert g <= 3 + LAG  # raised by the commit that waited for commit 3's answer
     w.commit(g + 1)  # raised once: later calls go on (and are skipped by the child)
     w.set_status("failed", "bad row")
     w.close()
@@ -99,9 +99,10 @@ def test_a_write_error_is_raised_once_with_the_childs_traceback(tmp_path):
         assert r.generations == 2 and r.status == "failed"
 
 
-def test_messages_that_wait_are_written_together_up_to_a_bad_row(tmp_path):
+def test_messages_that_wait_are_written_together_up_to_a_bad_row(tmp_path, monkeypatch):
     # the child is stopped while rank 0 sends: it then finds every message waiting at
     # once and writes them as one batch, with the one commit for the good generations
+    monkeypatch.setattr(service, "LAG_SECONDS", 600.0)  # no wait for the stopped child
     out = tmp_path / "b.h5"
     w = WriterProcess().create(out, {"job": "x"}, **SHAPES)
     os.kill(w._proc.pid, signal.SIGSTOP)
@@ -110,7 +111,7 @@ def test_messages_that_wait_are_written_together_up_to_a_bad_row(tmp_path):
         bad = _row(LAG - 1)
         bad["designs"] = np.zeros((4, 3))
         w.append_population(0, LAG - 1, bad)
-        w.commit(LAG)  # LAG commits unanswered: nothing waits yet
+        w.commit(LAG)  # LAG commits unanswered (and the create): nothing waits yet
         w.set_status("failed", "bad row")
     finally:
         os.kill(w._proc.pid, signal.SIGCONT)
@@ -120,6 +121,22 @@ def test_messages_that_wait_are_written_together_up_to_a_bad_row(tmp_path):
         assert r.generations == LAG - 1 and r.status == "failed"
         for g in range(LAG - 1):
             assert np.array_equal(r.population()["designs"][g], _row(g)["designs"])
+
+
+def test_rank_0_waits_for_a_commit_sent_more_than_lag_seconds_ago(tmp_path):
+    import time
+
+    w = WriterProcess().create(tmp_path / "t.h5", {"job": "x"}, **SHAPES)
+    _write(w, 2)
+    assert w._waiting == 2  # fresh commits: rank 0 went on
+    time.sleep(1.5 * service.LAG_SECONDS)
+    w.append_population(0, 2, _row(2))
+    w.append_timing(2, _timing(2), 0.0)
+    w.commit(3)
+    assert w._waiting == 1  # the two old ones answered; only the one just sent is not
+    w.close()
+    with RunReader(tmp_path / "t.h5") as r:
+        assert r.generations == 3
 
 
 def test_creating_over_an_existing_file_fails_with_the_path(tmp_path):

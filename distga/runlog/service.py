@@ -20,10 +20,13 @@ Messages are length-prefixed frames of records, each a code and a length: a
 population row (its fields' buffers in ``hdf5.PACKED_ORDER``), a timing row, the best design as
 its index in a row, a commit, or a pickled ``(op, args, kwargs)`` for the rest;
 the child answers each frame with ``ok`` or a pickled traceback. Writes are queued
-and go with the next ``commit`` as one frame (one pipe write a generation);
-``WriterProcess`` waits for the answer to commit ``g - 1`` before it sends commit
-``g``: at most one generation is ever on its way, as with a writer in the same
-process. The first error in the child is kept and returned at the next answered
+and go with the next ``commit`` as one frame (one pipe write a generation).
+``WriterProcess`` goes on while the child is behind by at most ``LAG`` frames, none
+sent more than ``LAG_SECONDS`` ago, and waits beyond that; a child that fell behind
+(fast generations, a late wake-up) writes the frames waiting for it together, with
+one commit. A rank 0 that dies loses nothing it sent (the child reads its input to
+the end); only if the child dies with it are the generations of those last frames
+lost. The first error in the child is kept and returned at the next answered
 call, where it is raised as ``RunLogError`` with the child's traceback; later
 writes are skipped.
 """
@@ -41,6 +44,7 @@ import subprocess
 import sys
 import time
 import traceback
+from collections import deque
 from types import SimpleNamespace
 
 import numpy as np
@@ -70,7 +74,11 @@ _OK = b"ok"  # the answer to a message that went well; otherwise the pickled tra
 _IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
 NICENESS = 5  # the writer yields the cores to busy ranks; it needs about 2 % of one
 POSTMORTEM_SECONDS = 30  # the child's limit for closing a file whose feeder died
-LAG = 3  # commits rank 0 may send before the oldest is answered (it waits beyond that)
+# rank 0 goes on while the writer is behind by at most LAG messages, none of them sent
+# more than LAG_SECONDS ago; beyond that it waits (a run whose processes are all killed
+# at once, the writer too, loses at most those)
+LAG = 8
+LAG_SECONDS = 0.1
 BATCH_FRAMES = 16  # at most this many waiting messages go with one commit
 PIPE_BYTES = 1 << 20  # the pipe to the child (Linux's default limit for a user)
 # the records that only add rows to the generation being committed
@@ -232,6 +240,7 @@ class WriterProcess:
         self._queue: list = []  # records not yet sent (they go with the next commit)
         self._queued = 0  # their bytes
         self._waiting = 0  # answers not yet read
+        self._sent: deque = deque()  # when each message not yet answered was sent
         self._inbox = bytearray()  # answer bytes read but not yet used
         self._closed = False
         self.path = None
@@ -262,6 +271,7 @@ class WriterProcess:
         except BrokenPipeError:
             self._dead()
         self._waiting += 1
+        self._sent.append(time.perf_counter())
 
     def _answers(self, keep: int = 0) -> None:
         """Read answers until at most ``keep`` are outstanding; raise the child's error."""
@@ -277,6 +287,7 @@ class WriterProcess:
             n = _FRAME.size + _FRAME.unpack_from(self._inbox)[0]
             answer, self._inbox = bytes(self._inbox[_FRAME.size : n]), self._inbox[n:]
             self._waiting -= 1
+            self._sent.popleft()
             if answer != _OK:
                 raise RunLogError(
                     f"writing the run log {self.path} failed:\n{pickle.loads(answer)}"
@@ -345,11 +356,13 @@ class WriterProcess:
         self._call("set_attr", key, value)
 
     def commit(self, generations: int) -> None:
-        """Commit generation ``generations``; waits only while ``LAG`` commits before it
-        are unanswered."""
+        """Commit generation ``generations``; waits only while the writer is behind by
+        more than ``LAG`` messages or by one sent over ``LAG_SECONDS`` ago."""
         self._queue_head(_COMMIT.pack(COMMIT, _COMMIT_BODY.size, generations), size=0)
         self._flush()
-        self._answers(keep=LAG)
+        now = time.perf_counter()
+        while self._waiting > LAG or (self._waiting and now - self._sent[0] > LAG_SECONDS):
+            self._answers(keep=self._waiting - 1)
 
     def set_status(self, status: str, stop_reason: str = "") -> None:
         """Set the run's status; it goes with the next commit or ``close``."""
