@@ -7,8 +7,12 @@ every run, is the same as with the plain numpy version.
 
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 
 @njit(cache=True)
@@ -127,7 +131,45 @@ def assess_arrays(objective, constraints, diverged, genomes, fmax, alpha, eta):
 # ``rng.bit_generator.ctypes`` gives the C functions and the state of a generator
 # (numpy's documented interface for compiled code). The loops below make the same
 # calls to them as ``Generator.random`` and ``Generator.integers`` do, so the stream,
-# the draws and the state afterwards are those of the numpy calls they replace.
+# the draws and the state afterwards are those of the numpy calls they replace. The
+# functions come in as their addresses (``function_address``) and are called through
+# ``_double``/``_uint32``: numba types a ctypes function object anew at every call,
+# which cost more than the rest of the call together.
+
+
+def _caller(result: ir.Type, numba_result):
+    """An intrinsic ``f(address, state)`` calling the C function ``result f(void *)``."""
+
+    @intrinsic
+    def call(typingctx, address, state):
+        def codegen(context, builder, signature, args):
+            fnty = ir.FunctionType(result, [ir.IntType(8).as_pointer()])
+            fn = builder.inttoptr(args[0], fnty.as_pointer())
+            return builder.call(fn, [builder.inttoptr(args[1], ir.IntType(8).as_pointer())])
+
+        return numba_result(types.intp, types.intp), codegen
+
+    return call
+
+
+_double = _caller(ir.DoubleType(), types.float64)
+_uint32 = _caller(ir.IntType(32), types.uint32)
+
+
+_ADDRESSES: dict[int, tuple[object, int]] = {}  # id -> (the function object, its address)
+
+
+def function_address(fn) -> int:
+    """The address of a ctypes function pointer (as ``rng.bit_generator.ctypes`` has them;
+    numpy keeps one such object a generator, so the address is looked up once)."""
+    hit = _ADDRESSES.get(id(fn))
+    if hit is not None and hit[0] is fn:
+        return hit[1]
+    if len(_ADDRESSES) >= 256:
+        _ADDRESSES.clear()
+    address = ctypes.cast(fn, ctypes.c_void_p).value
+    _ADDRESSES[id(fn)] = (fn, address)  # the object is kept, so its id is not reused
+    return address
 
 
 @njit(cache=True)
@@ -135,7 +177,7 @@ def _uniforms(next_double, state, out):
     """``out[:] = rng.random(out.shape)`` (one double a call, C order)."""
     flat = out.reshape(-1)
     for i in range(flat.shape[0]):
-        flat[i] = next_double(state)
+        flat[i] = _double(next_double, state)
 
 
 @njit(cache=True)
@@ -145,12 +187,12 @@ def _bounded(next_uint32, state, span):
     if span == 0:
         return np.int64(0)
     excl = np.uint64(span) + np.uint64(1)
-    m = np.uint64(next_uint32(state)) * excl
+    m = np.uint64(_uint32(next_uint32, state)) * excl
     leftover = m & np.uint64(0xFFFFFFFF)
     if leftover < excl:
         threshold = (np.uint64(0xFFFFFFFF) - np.uint64(span)) % excl
         while leftover < threshold:
-            m = np.uint64(next_uint32(state)) * excl
+            m = np.uint64(_uint32(next_uint32, state)) * excl
             leftover = m & np.uint64(0xFFFFFFFF)
     return np.int64(m >> np.uint64(32))
 
@@ -179,7 +221,7 @@ def _cross_and_mutate_drawing(next_double, next_uint32, state, pool, probability
                 pool[b, s] = t
     for i in range(n):
         for s in range(length):
-            if next_double(state) < rate:
+            if _double(next_double, state) < rate:
                 pool[i, s] ^= 1
     return pool
 

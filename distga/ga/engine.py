@@ -25,7 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import assess_arrays, cross_and_mutate_drawing, rank_breed_drawing
+from ._kernels import (
+    assess_arrays,
+    cross_and_mutate_drawing,
+    function_address,
+    rank_breed_drawing,
+)
 from .encoding import Encoding
 from .fitness import FitnessConfig
 from .operators import cumulative_rank_probabilities, rank_order, tournament_selection
@@ -112,17 +117,14 @@ def breed(
     """
     n = config.population
     bits = rng.bit_generator.ctypes
+    draws = function_address(bits.next_double), function_address(bits.next_uint32)
     pc, pm = config.crossover_probability, config.mutation_probability
     if config.selection == "rank":
         cum = cumulative_rank_probabilities(len(fitness), config.rank_pressure)
-        children = rank_breed_drawing(
-            bits.next_double, bits.next_uint32, bits.state_address, genomes, fitness, cum, n, pc, pm
-        )
+        children = rank_breed_drawing(*draws, bits.state_address, genomes, fitness, cum, n, pc, pm)
     else:
         pool = genomes[tournament_selection(fitness, n, rng, config.tournament_size)]
-        children = cross_and_mutate_drawing(
-            bits.next_double, bits.next_uint32, bits.state_address, pool, pc, pm
-        )
+        children = cross_and_mutate_drawing(*draws, bits.state_address, pool, pc, pm)
     if config.elitism:
         children[n - config.elitism :] = genomes[rank_order(fitness)[: config.elitism]]
     return children

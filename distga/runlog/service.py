@@ -69,6 +69,7 @@ _ROW_SCALAR_KEYS = PACKED_ORDER[5:10]
 _ROW_SCALARS = struct.Struct("<qqqdd")
 _NARROW_ARRAYS = PACKED_ORDER[10:12]
 _ROW_TAIL = _ROW_SCALARS.size + RNG_BYTES
+_F8 = np.dtype(np.float64)
 assert PACKED_ORDER[12:] == ("rng_state",)
 _OK = b"ok"  # the answer to a message that went well; otherwise the pickled traceback
 _IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
@@ -322,14 +323,23 @@ class WriterProcess:
         ``PACKED_ORDER``: the 8-byte fields first, so every field in the record is
         aligned; the child checks the size against its datasets' shapes.
         """
-        wide = [np.ascontiguousarray(data[k], dtype=np.float64) for k in _WIDE_ARRAYS]
-        scalars = _ROW_SCALARS.pack(*(data[k] for k in _ROW_SCALAR_KEYS))
-        narrow = [np.ascontiguousarray(data[k], dtype=np.uint8) for k in _NARROW_ARRAYS]
+        body, size = [], _ROW_TAIL
+        for k in _WIDE_ARRAYS:
+            a = data[k]
+            if type(a) is not np.ndarray or a.dtype != _F8 or not a.flags.c_contiguous:
+                a = np.ascontiguousarray(a, dtype=_F8)
+            body.append(a)
+            size += a.nbytes
+        body.append(_ROW_SCALARS.pack(*[data[k] for k in _ROW_SCALAR_KEYS]))
+        for k in _NARROW_ARRAYS:
+            a = np.ascontiguousarray(data[k])
+            a = a.view(np.uint8) if a.dtype == np.bool_ else a.astype(np.uint8, copy=False)
+            body.append(a)
+            size += a.nbytes
         state = data["rng_state"]
         if len(state) > RNG_BYTES:
             raise RunLogError(f"rng_state: {len(state)} bytes, more than the {RNG_BYTES} it holds")
-        body = [*wide, scalars, *narrow, state.ljust(RNG_BYTES, b"\0")]
-        size = sum(a.nbytes for a in wide) + sum(a.nbytes for a in narrow) + _ROW_TAIL
+        body.append(state.ljust(RNG_BYTES, b"\0"))
         n = _ROW_BODY.size + size
         self._queue_head(_ROW.pack(POPULATION, n, island, row), *body, size=size)
 
