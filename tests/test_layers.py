@@ -56,10 +56,11 @@ def test_ga_knows_nothing_of_mpi_hdf5_or_the_model():
                 ("mpi4py", "h5py", "distga.model", "distga.parallel", "distga.runlog")
             ), (f.name, name)
             # compiled loops live in ga/_kernels.py, which imports numpy and numba only
-            if name.startswith("numba"):
+            # (with numba's IR builder llvmlite and ctypes, for the bit generator's calls)
+            if name.startswith(("numba", "llvmlite")):
                 assert f.name == "_kernels.py", f
     for name in _imports(PKG / "ga" / "_kernels.py"):
-        assert name.split(".")[0] in {"numpy", "numba", "__future__"}, name
+        assert name.split(".")[0] in {"numpy", "numba", "llvmlite", "ctypes", "__future__"}, name
 
 
 def test_only_parallel_imports_mpi4py_and_only_runlog_imports_h5py():
