@@ -213,6 +213,9 @@ class MasterWorkerEvaluator:
         n = len(designs)
         batch = self.batches
         self.batches += 1
+        spd = self._seconds_per_design
+        if self.n_ranks == 1 or (spd is not None and n * spd < self.min_parallel_seconds):
+            return self._analyse_here(designs)
         rows = np.empty((n, self._width))
         t_start = time.perf_counter()
         busy = np.zeros(self.n_ranks)
@@ -220,19 +223,14 @@ class MasterWorkerEvaluator:
         counts = np.zeros(self.n_ranks, dtype=np.int64)
         outstanding: dict[int, deque] = {w: deque() for w in range(1, self.n_ranks)}
         next_row = 0  # dynamic hand-out: designs [next_row, n) are not yet assigned
-        static = self.chunking == "static" or self.n_ranks == 1
+        static = self.chunking == "static"
         mine: deque = deque()
-        spd = self._seconds_per_design
-        if self.n_ranks > 1 and spd is not None and n * spd < self.min_parallel_seconds:
-            static, self._local_only = True, True  # too small to be worth spreading
-        else:
-            self._local_only = False
 
         parts = getattr(self.problem, "n_parts", 1)
         # a block that takes a few ms: worth a helper thread (below) and a split tail; on
         # cheaper ones the hand-off, the extra task and the merge cost more than they save
         costly = spd is not None and spd * self._lanes >= THREAD_SECONDS
-        split = parts > 1 and self.n_ranks > 1 and not static and costly
+        split = parts > 1 and not static and costly
         pending: deque = deque()  # a split chunk's part tasks not yet handed out
         partials: dict[int, dict[int, np.ndarray]] = {}  # start -> part -> rows
 
@@ -287,7 +285,7 @@ class MasterWorkerEvaluator:
         # Costly batches: the master's own chunks run on a helper thread (the kernel
         # releases the GIL), so this thread answers every worker at once instead of
         # after its chunk; cheap ones stay on this thread (a hand-off costs ~0.1 ms).
-        threaded = self.n_ranks > 1 and not self._local_only and costly
+        threaded = costly
         running: list = []  # at most one (chunk, future) on the helper thread
 
         def start(chunk: tuple[int, int, int]) -> None:
@@ -326,11 +324,7 @@ class MasterWorkerEvaluator:
             return src
 
         if static:
-            parts = (
-                self._static_chunks(n)
-                if self.n_ranks > 1 and not self._local_only
-                else [(0, n)] + [(n, 0)] * (self.n_ranks - 1)
-            )
+            parts = self._static_chunks(n)
             if parts[0][1]:
                 mine.append((*parts[0], -1))
             for w in range(1, self.n_ranks):
@@ -389,6 +383,21 @@ class MasterWorkerEvaluator:
         t = RankTiming(busy, comm_s, np.maximum(wall - busy - comm_s, 0.0), counts)
         self.timing.add(t)
         return _unpack(rows, self._m, self._p)
+
+    def _analyse_here(self, designs: np.ndarray) -> Evaluation:
+        """A batch too small to be worth spreading (or a job of one rank): analysed on
+        this rank alone, as the serial evaluator does (messages and waking the workers
+        would cost more than they save), so such a job does on N ranks what it does on 1."""
+        t0 = time.perf_counter()
+        result = self.problem.evaluate(designs)
+        seconds = time.perf_counter() - t0
+        if len(designs):
+            self._seconds_per_design = seconds / len(designs)
+        t = RankTiming.zeros(self.n_ranks)
+        t.busy[0] = seconds
+        t.designs[0] = len(designs)
+        self.timing.add(t)
+        return result
 
     def close(self, exit_code: int = 0) -> None:
         """Tell every worker to stop (they exit with ``exit_code``)."""
