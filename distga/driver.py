@@ -25,6 +25,7 @@ from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
 from .problems import Evaluation, make_problem
 from .runlog import RunReader, WriterProcess, repair
+from .runlog.hdf5 import pack_rng_state
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 
@@ -408,7 +409,7 @@ def generation_row(gen: Generation, cached: CachedEvaluation, seconds: float, rn
         "best_index": gen.best_index,
         "best_share": gen.best_share,
         "wall_time": seconds,
-        "rng_state": _rng_json(rng),
+        "rng_state": pack_rng_state(rng.bit_generator.state),
     }
 
 

@@ -225,3 +225,34 @@ def test_the_writer_never_preempts_its_rank_and_its_pipe_holds_the_lag(tmp_path)
         assert fcntl.fcntl(w._out, fcntl.F_GETPIPE_SZ) == min(PIPE_BYTES, allowed)
     finally:
         w.close()
+
+
+def test_a_packed_pcg64_state_is_stored_as_its_json(tmp_path):
+    # rank 0 sends PCG64 states packed (two 128-bit integers); the log keeps the JSON of
+    # bit_generator.state, whatever bytes the packed form ends in (zeros included)
+    from distga.runlog.hdf5 import pack_rng_state
+
+    states = []
+    for seed, draws in ((1, 0), (2, 3), (3, 1)):
+        rng = np.random.default_rng(seed)
+        rng.integers(0, 7, draws)  # 32-bit draws: has_uint32 0 or 1
+        states.append(rng.bit_generator.state)
+    zero = dict(states[0], has_uint32=0, uinteger=0)  # the packed form ends in zero bytes
+    states.append(zero)
+    out = tmp_path / "r.h5"
+    w = WriterProcess().create(out, {"job": "x"}, **SHAPES)
+    for g, state in enumerate(states):
+        row = dict(_row(g), rng_state=pack_rng_state(state))
+        assert row["rng_state"][-1:] == b"\0" or g < 3
+        w.append_population(0, g, row)
+        w.append_timing(g, _timing(g), 0.0)
+        w.commit(g + 1)
+    w.close()
+    with RunReader(out) as r:
+        for g, state in enumerate(states):
+            assert r.rng_state(0, g + 1) == state
+            restored = np.random.default_rng()
+            restored.bit_generator.state = r.rng_state(0, g + 1)
+            again = np.random.default_rng()
+            again.bit_generator.state = state
+            assert np.array_equal(restored.random(4), again.random(4))

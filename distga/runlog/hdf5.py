@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import time
 from pathlib import Path
 
@@ -80,6 +81,42 @@ PACKED_ORDER = (
     "rng_state",
 )
 assert sorted(PACKED_ORDER) == sorted(_PER_GENERATION)
+
+
+# a PCG64 state as the run's process sends it: the tag, then state and increment (128-bit,
+# little-endian), has_uint32 and uinteger; the writer stores it as the JSON text of
+# ``bit_generator.state`` (formatting two 128-bit integers is the costlier half of it)
+PCG64_TAG = b"\x01"
+_PCG64 = struct.Struct("<16s16sBI")
+
+
+def pack_rng_state(state: dict) -> bytes:
+    """A ``bit_generator.state`` for the run log's ``rng_state``: PCG64 packed, any
+    other generator as its JSON text (``rng_state_text`` turns both into the JSON)."""
+    if state.get("bit_generator") == "PCG64" and set(state) == _PCG64_KEYS:
+        s = state["state"]
+        return PCG64_TAG + _PCG64.pack(
+            s["state"].to_bytes(16, "little"),
+            s["inc"].to_bytes(16, "little"),
+            state["has_uint32"],
+            state["uinteger"],
+        )
+    return json.dumps(state).encode()
+
+
+_PCG64_KEYS = {"bit_generator", "state", "has_uint32", "uinteger"}
+
+
+def rng_state_text(field: bytes) -> bytes:
+    """The JSON text of a state from ``pack_rng_state`` (``json.loads`` gives the state)."""
+    if field[:1] != PCG64_TAG:
+        return field
+    state, inc, has_uint32, uinteger = _PCG64.unpack_from(field, 1)
+    return (
+        f'{{"bit_generator": "PCG64", "state": {{"state": {int.from_bytes(state, "little")}, '
+        f'"inc": {int.from_bytes(inc, "little")}}}, "has_uint32": {has_uint32}, '
+        f'"uinteger": {uinteger}}}'
+    ).encode()
 
 
 def library_versions() -> dict[str, str]:
@@ -296,6 +333,8 @@ class RunWriter:
         for name in PACKED_ORDER:
             r = rows[name]
             fields[name] = v = np.frombuffer(payload, r.dtype, count=r.count, offset=offset)
+            if name == "rng_state":
+                v = np.array([rng_state_text(v.tobytes())], dtype=r.dtype)  # all its bytes
             r.put(row, v)
             offset += r.count * r.dtype.itemsize
         self._last_rows[island] = fields
