@@ -52,3 +52,25 @@ def run_python(code: str, n: int, timeout: float = 240, env: dict | None = None)
     return subprocess.run(
         cmd, capture_output=True, text=True, timeout=timeout, env=full_env, cwd=REPO
     )
+
+
+def wait_for_writer(path, timeout: float = 30.0) -> None:
+    """Wait until the run log's writer process has closed ``path`` and exited.
+
+    A killed run's writer finishes the log after the launcher is gone: MPICH's launcher
+    waits for it (it holds rank 0's stderr), Open MPI's may return first.
+    """
+    import time
+
+    from distga.runlog import RunReader, writer_state
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with RunReader(path) as r:
+                if writer_state(str(r.attrs["writer"])) != "alive":
+                    return
+        except Exception:  # opened while the writer closes it: look again
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"the writer of {path} did not finish within {timeout} s")

@@ -5,7 +5,7 @@ import time
 import h5py
 import numpy as np
 import pytest
-from mpi_util import REPO, run, run_python
+from mpi_util import REPO, run, run_python, wait_for_writer
 
 pytestmark = pytest.mark.mpi
 
@@ -157,6 +157,7 @@ def test_worker_killed_mid_run_ends_the_job(tmp_path):
     )
     assert time.monotonic() - t0 < 30
     assert r.returncode != 0
+    wait_for_writer(out)
     with h5py.File(out, "r", swmr=True) as f:
         # rank 2 dies in batch 4 or later; the commit in flight may be lost
         assert f.attrs["generations"] >= 3

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from mpi_util import REPO, mpiexec
+from mpi_util import REPO, mpiexec, wait_for_writer
 
 from distga.cli import main
 from distga.runlog import RunReader
@@ -117,6 +117,7 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, reference, ranks, delay
         time.sleep(base + rng.random() * 0.2)
         os.killpg(p.pid, signal.SIGKILL)
         p.communicate(timeout=30)
+        wait_for_writer(out)
         with RunReader(out) as r:  # readable after the kill, every committed row intact
             g = r.generations
             assert g >= 1
