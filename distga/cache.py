@@ -125,10 +125,7 @@ class FitnessCache:
         """``(keys, rows)``: every row's key and the rows to analyse (the first row of
         each genome not in the cache)."""
         genomes = np.ascontiguousarray(genomes, dtype=np.uint8)
-        index = self._index if self._index is not None else self._index_for(genomes)
-        if type(index) is _IntIndex:  # the common case, one call
-            return K.plan(index.keys, index.rows, genomes)
-        return index.plan(genomes)
+        return self._index_for(genomes).plan(genomes)
 
     def complete(self, keys, todo: np.ndarray, analysed: Evaluation) -> Evaluation:
         """Store ``analysed`` (the evaluations of rows ``todo``) and return every row's."""
@@ -155,8 +152,7 @@ class FitnessCache:
             K.put_rows(self._store, base, e.objective, e.constraints, e.peaks, e.diverged)
             parts = self._take(self._index.lookup(keys))
         result = Evaluation(*parts)
-        if self.scope == "generation":
-            self.end_generation(keys)
+        self.end_generation(keys)
         return result
 
     def _take(self, rows: np.ndarray):
@@ -240,15 +236,9 @@ class CachedEvaluation:
         return result
 
     def __call__(self, genomes: np.ndarray, designs: np.ndarray) -> Evaluation:
-        c = self.cache
-        if c.scope == "none":
-            return self.complete((None, None), self.analyse(designs))
-        keys, todo = c.plan(genomes)  # ``plan`` and ``complete`` inline: once a generation
-        if len(todo):
-            analysed = self.analyse(designs[todo])
-        else:
+        plan, todo = self.plan(genomes, designs)
+        analysed = self.analyse(todo) if len(todo) or plan[0] is None else None
+        if analysed is None:
+            c = self.cache
             analysed = Evaluation.concatenate([], c.n_constraints, c.n_peaks)
-        result = c.complete(keys, todo, analysed)
-        self.last_new, self.last_hits = len(todo), len(keys) - len(todo)
-        self.total_new += self.last_new
-        return result
+        return self.complete(plan, analysed)

@@ -25,7 +25,7 @@ from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
 from .problems import Evaluation, make_problem
 from .runlog import RunReader, WriterProcess, repair
-from .runlog.hdf5 import pack_rng_state
+from .runlog.hdf5 import pack_rng_state, rng_state_text
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 
@@ -59,15 +59,8 @@ class RunResult:
 
 
 def _rng_json(rng: np.random.Generator) -> bytes:
-    """The generator's state as JSON (``bit_generator.state``; PCG64's written directly)."""
-    st = rng.bit_generator.state
-    if st["bit_generator"] == "PCG64":
-        s = st["state"]
-        return (
-            f'{{"bit_generator": "PCG64", "state": {{"state": {s["state"]}, "inc": {s["inc"]}}}, '
-            f'"has_uint32": {st["has_uint32"]}, "uinteger": {st["uinteger"]}}}'
-        ).encode()
-    return json.dumps(st).encode()
+    """The generator's state as the JSON text of ``bit_generator.state``."""
+    return rng_state_text(pack_rng_state(rng.bit_generator.state))
 
 
 def _progress_line(gen: Generation, new: int, hits: int, seconds: float) -> str:
