@@ -123,13 +123,15 @@ def test_messages_that_wait_are_written_together_up_to_a_bad_row(tmp_path, monke
             assert np.array_equal(r.population()["designs"][g], _row(g)["designs"])
 
 
-def test_rank_0_waits_for_a_commit_sent_more_than_lag_seconds_ago(tmp_path):
+def test_rank_0_waits_for_a_commit_sent_more_than_lag_seconds_ago(tmp_path, monkeypatch):
     import time
 
     w = WriterProcess().create(tmp_path / "t.h5", {"job": "x"}, **SHAPES)
+    monkeypatch.setattr(service, "LAG_SECONDS", 600.0)  # however slow this machine is
     _write(w, 2)
     assert w._waiting == 2  # fresh commits: rank 0 went on
-    time.sleep(1.5 * service.LAG_SECONDS)
+    monkeypatch.setattr(service, "LAG_SECONDS", 0.05)
+    time.sleep(0.1)
     w.append_population(0, 2, _row(2))
     w.append_timing(2, _timing(2), 0.0)
     w.commit(3)
