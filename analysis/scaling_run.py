@@ -8,7 +8,11 @@ utilisation (busy over ranks x wall time: what the parallel layer loses to idle
 and messages) and the master's time outside analysis per generation. When busy
 grows with the rank count for the same analyses, the cores themselves got
 slower (shared caches, memory bandwidth, a virtual machine's siblings): the
-speedup then falls short of the utilisation by that factor.
+speedup then falls short of the utilisation by that factor. ``--ceiling`` measures
+that factor directly, after each run: the job's analyses in n independent processes
+at once against one alone (``distga.bench.core_ceiling``), the speedup perfect
+parallel code would get at that moment, printed beside the runs' speedup (as the
+median over the repeats of each repeat's ratio).
 
     python analysis/scaling_run.py --job jobs/scaling-cost.toml --ranks 1 2 --out-dir runs/scaling
     python analysis/scaling_run.py ... --launcher "srun -n {n}"          # on a cluster
@@ -71,6 +75,12 @@ def main(argv=None) -> int:
         help="run the sweep this many times, interleaved, and keep each rank "
         "count's fastest run (shared machines are noisy)",
     )
+    ap.add_argument(
+        "--ceiling",
+        action="store_true",
+        help="after each run on n > 1 ranks, measure this machine's n-core ceiling "
+        "(with --ranks starting at 1, strong scaling)",
+    )
     args = ap.parse_args(argv)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     launcher = args.launcher or default_launcher()
@@ -81,6 +91,8 @@ def main(argv=None) -> int:
 
         base_pop = load_job(args.job, args.overrides).values["ga"]["population"]
     best: dict[int, dict] = {}
+    seconds: dict[int, list[float]] = {n: [] for n in args.ranks}  # each repeat's run
+    ceilings: dict[int, list[float]] = {n: [] for n in args.ranks}
     for rep in range(args.repeats):
         for n in args.ranks:
             out = args.out_dir / f"{label}-n{n}.h5"
@@ -105,6 +117,12 @@ def main(argv=None) -> int:
                 sys.stderr.write(r.stdout + r.stderr)
                 return r.returncode
             row = summarise(tmp)
+            seconds[n].append(row["seconds"])
+            if args.ceiling and n > 1:
+                from distga.bench import core_ceiling
+
+                c = core_ceiling(args.job, n, args.overrides, pairs=1)
+                ceilings[n].append(c["ceiling"])
             if n not in best or row["seconds"] < best[n]["seconds"]:
                 tmp.replace(out)
                 row["file"] = str(out)
@@ -112,7 +130,6 @@ def main(argv=None) -> int:
             else:
                 tmp.unlink()
     rows = [best[n] for n in args.ranks]
-    t0 = rows[0]["seconds"] * (rows[0]["ranks"] if not args.weak else 1)
     print(
         f"{'ranks':>5} {'pop':>6} {'analyses':>9} {'seconds':>9} {'speedup':>8} "
         f"{'eff.':>6} {'busy s':>8} {'util.':>6} {'master us/gen':>14}"
@@ -132,8 +149,25 @@ def main(argv=None) -> int:
             f"{row['seconds']:9.3f} {sp:8.2f} {eff:6.2f} {busy:8.3f} {row['utilisation']:6.2f} "
             f"{row['master_overhead_us']:14.0f}"
         )
+    if args.ceiling and not args.weak and args.ranks[0] == 1:
+        import numpy as np
+
+        base = 1
+        print(f"\neach repeat against 1 rank, median over {args.repeats} repeat(s):")
+        print(f"{'ranks':>5} {'speedup':>8} {'ceiling':>8} {'of ceiling':>11}")
+        for row in rows:
+            n = row["ranks"]
+            if n == base or not ceilings[n]:
+                continue
+            sp = np.array(seconds[base]) / np.array(seconds[n])
+            c = np.array(ceilings[n])
+            row.update(
+                repeat_speedups=sp.tolist(),
+                ceilings=c.tolist(),
+                of_ceiling=float(np.median(sp / c)),
+            )
+            print(f"{n:5d} {np.median(sp):8.2f} {np.median(c):8.2f} {row['of_ceiling']:11.2f}")
     (args.out_dir / f"{label}-summary.json").write_text(json.dumps(rows, indent=1))
-    del t0
     return 0
 
 

@@ -114,6 +114,93 @@ def run_overhead(job_path: str, runs: int = 9) -> dict:
     }
 
 
+# A process that analyses one fixed batch of the job's designs on request: it prints
+# "ready" once warm, then for each line "N" on its input runs N batches and prints the
+# seconds they took (``core_ceiling``).
+_BATCH_WORKER = """
+import sys, time, numpy as np
+from distga.config import load_job
+from distga.problems import make_problem
+job = load_job(sys.argv[1], sys.argv[3:])
+p = make_problem(job.problem_spec())
+rng = np.random.default_rng(0)
+X = p.lower + (p.upper - p.lower) * rng.random((int(sys.argv[2]), p.n_var))
+p.evaluate(X)
+print("ready", flush=True)
+for line in sys.stdin:
+    t0 = time.perf_counter()
+    for _ in range(int(line)):
+        p.evaluate(X)
+    print(time.perf_counter() - t0, flush=True)
+"""
+
+
+def core_ceiling(
+    job_path: str,
+    n: int,
+    overrides=(),
+    designs: int = 64,
+    seconds: float = 0.5,
+    pairs: int = 3,
+) -> dict:
+    """What ``n`` cores of this machine give at most: the job's analyses in ``n``
+    independent processes at once against one process alone.
+
+    No MPI and no GA: each process analyses the same batch of ``designs`` random designs
+    over and over, about ``seconds`` of work. One alone and then ``n`` together, ``pairs``
+    times in turn; the ceiling of each pair is ``n x (alone time) / (mean time together)``,
+    the speedup that perfect parallel code would get. Cores that slow each other (shared
+    caches, memory bandwidth, a virtual machine's busy neighbours) keep it under ``n``;
+    an MPI run's speedup over this ceiling is what the parallel layer achieves.
+    """
+    cmd = [sys.executable, "-c", _BATCH_WORKER, str(job_path), str(designs), *overrides]
+    procs = [
+        subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(n)
+    ]
+    try:
+        for p in procs:
+            if p.stdout.readline().strip() != "ready":
+                p.stdin.close()
+                error = p.stderr.read().strip().splitlines()[-1:]
+                raise RuntimeError(
+                    f"the batch worker for {job_path} did not start: {''.join(error)}"
+                )
+
+        def timed(group, reps):
+            for p in group:
+                p.stdin.write(f"{reps}\n")
+                p.stdin.flush()
+            return [float(p.stdout.readline()) for p in group]
+
+        one = timed(procs[:1], 1)[0]
+        reps = max(1, round(seconds / max(one, 1e-9)))
+        rows = []
+        for _ in range(pairs):
+            alone = timed(procs[:1], reps)[0]
+            together = timed(procs, reps)
+            rows.append((n * alone / (sum(together) / n), alone, max(together)))
+    finally:
+        for p in procs:
+            p.stdin.close()
+        for p in procs:
+            p.wait()
+    rows.sort()
+    ceiling, alone, together = rows[len(rows) // 2]
+    return {
+        "ranks": n,
+        "ceiling": ceiling,
+        "ceiling_low": rows[0][0],
+        "ceiling_high": rows[-1][0],
+        "alone": alone,
+        "together": together,
+        "analysis_ms": 1e3 * alone / (reps * designs),
+        "repeats": reps,
+    }
+
+
 def run_bench(batches, min_seconds: float) -> int:
     r = measure(tuple(batches), min_seconds)
     print(f"plain reference RK4: {r['reference']:10.0f} analyses/s/core")

@@ -65,6 +65,7 @@ def test_scaling_runner_and_plots(tmp_path):
             "ga.max_generations=3",
             "--set",
             "ga.population=32",
+            "--ceiling",
         ],
         capture_output=True,
         text=True,
@@ -74,6 +75,8 @@ def test_scaling_runner_and_plots(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = json.loads((out / "strong-summary.json").read_text())
     assert [x["ranks"] for x in rows] == [1, 2]
+    assert len(rows[1]["ceilings"]) == 1 and rows[1]["ceilings"][0] > 0  # one a repeat
+    assert rows[1]["of_ceiling"] > 0 and "of ceiling" in r.stdout
     assert all(x["analyses"] == 3 * 32 for x in rows)  # no cache: a fixed workload
     r = subprocess.run(
         [
