@@ -177,10 +177,11 @@ class Runner:
     def _record(
         self, writer, gen: Generation, rng, seconds: float, timing, master_overhead: float
     ) -> None:
-        """Send generation ``gen`` to the run log's writer process and commit it."""
+        """Send generation ``gen`` to the run log's writer process and commit it (the
+        last generation's commit goes with the status and the close after it)."""
         self.best = record_population(writer, 0, gen, self.cached, seconds, rng, self.best)
         writer.append_timing(gen.generation - 1, timing, master_overhead)
-        writer.commit(gen.generation)
+        writer.commit(gen.generation, last=gen.stop_reason is not None)
 
     # -- resume ------------------------------------------------------------
     def _restore(self, reader: RunReader, rng: np.random.Generator) -> Generation:

@@ -246,7 +246,7 @@ class IslandRunner:
                 writer.append_migrations([(g, s, t, obj, gm) for s, t, gm, obj in records])
                 writer.append_timing(g - 1, self.router.take_timing(), 0.0)
                 writer.set_attr("island_stops", json.dumps(done))
-                writer.commit(g)
+                writer.commit(g, last=stopping)
                 if not self.quiet:
                     b = max(range(self.k), key=lambda i: gens[i].fitness[gens[i].best_index])
                     self.print(

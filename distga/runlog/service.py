@@ -365,10 +365,16 @@ class WriterProcess:
     def set_attr(self, key: str, value) -> None:
         self._call("set_attr", key, value)
 
-    def commit(self, generations: int) -> None:
+    def commit(self, generations: int, last: bool = False) -> None:
         """Commit generation ``generations``; waits only while the writer is behind by
-        more than ``LAG`` messages or by one sent over ``LAG_SECONDS`` ago."""
+        more than ``LAG`` messages or by one sent over ``LAG_SECONDS`` ago.
+
+        ``last``: the run's final generation, which goes with the status and the close
+        that follow it (one message, one wake-up of the writer, instead of two).
+        """
         self._queue_head(_COMMIT.pack(COMMIT, _COMMIT_BODY.size, generations), size=0)
+        if last:
+            return
         self._flush()
         now = time.perf_counter()
         while self._waiting > LAG or (self._waiting and now - self._sent[0] > LAG_SECONDS):
