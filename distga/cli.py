@@ -124,6 +124,8 @@ def prepare_run(args) -> tuple:
         return _resume_job(out, None, [], None), out, True
     out = Path(args.out)
     _check_out(out, args.resume, args.overwrite)
+    if args.overwrite and not args.resume and out.exists():
+        _wait_for_writer(out, "overwritten")
     if args.resume:
         _wait_for_writer(out)
         return _resume_job(out, args.job, args.overrides, args.seed), out, True
@@ -235,19 +237,20 @@ def _launcher_rank() -> int:
     return 0
 
 
-def _wait_for_writer(path: Path) -> None:
-    """Wait for a writer process still closing ``path``; refuse one that keeps writing."""
+def _wait_for_writer(path: Path, doing: str = "resumed") -> None:
+    """Wait for a writer process still closing ``path``; refuse one that keeps writing
+    (a run in progress cannot be ``doing``: resumed, or overwritten)."""
     try:
         with RunReader(path) as r:
             identity = str(r.attrs.get("writer", ""))
     except RunLogError:
-        return  # _resume_job reports what is wrong with the file
+        return  # not a run log (resume reports what is wrong with it; overwrite may go on)
     deadline = time.monotonic() + WRITER_WAIT_SECONDS
     while writer_state(identity) == "alive":
         if time.monotonic() > deadline:
             raise UsageError(
                 f"--out {path}: its writer (process {identity}) is still running; "
-                "a run in progress cannot be resumed"
+                f"a run in progress cannot be {doing}"
             )
         time.sleep(0.05)
 

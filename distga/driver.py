@@ -220,7 +220,8 @@ class Runner:
                 self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
                 return self._result(status, last.stop_reason, last.generation, 0.0)
             repair(self.out)
-            writer.reopen(self.out)
+            ev = self.evaluator
+            writer.reopen(self.out, _resumed_attrs(ev.n_ranks, ev.library), ev.n_ranks)
             writer.set_status("running")
             if last.stop_reason is not None:  # it had finished but was not marked so
                 writer.set_status(_status_of(last.stop_reason), last.stop_reason)
@@ -338,6 +339,11 @@ def with_writer(body: Callable[[WriterProcess], RunResult]) -> RunResult:
         raise
     writer.close()
     return result
+
+
+def _resumed_attrs(n_ranks: int, library: str) -> dict:
+    """The root attributes a resumed run sets: the ranks and the MPI it goes on with."""
+    return {"n_ranks": n_ranks, "mpi_library": library}
 
 
 def has_generations(path) -> bool:

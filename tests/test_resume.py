@@ -83,8 +83,16 @@ def _stop_signal():
     return signal.SIGUSR1 if "--oversubscribe" in mpiexec() else signal.SIGTERM
 
 
-@pytest.mark.parametrize("ranks", [None, pytest.param(2, marks=pytest.mark.mpi)])
-def test_sigterm_then_resume_gives_the_uninterrupted_run(tmp_path, reference, ranks):
+@pytest.mark.parametrize(
+    "ranks,then",
+    [
+        (None, None),
+        pytest.param(2, 2, marks=pytest.mark.mpi),
+        pytest.param(None, 2, marks=pytest.mark.mpi),  # resumed on more ranks
+        pytest.param(2, None, marks=pytest.mark.mpi),  # ... and on fewer
+    ],
+)
+def test_sigterm_then_resume_gives_the_uninterrupted_run(tmp_path, reference, ranks, then):
     out = tmp_path / "t.h5"
     p = _spawn(["run", JOB, "--out", str(out), *SLOW], n=ranks)
     _wait_generations(out, 5, p)
@@ -95,14 +103,22 @@ def test_sigterm_then_resume_gives_the_uninterrupted_run(tmp_path, reference, ra
     assert p.returncode == 75, err
     with RunReader(out) as r:
         assert r.status == "interrupted" and 5 <= r.generations < len(reference[0]["genomes"])
+        done = r.generations
     cmd = ["resume", str(out), "--quiet"]
-    if ranks:
-        q = _spawn(cmd, n=ranks)
-        q.communicate(timeout=120)
-        assert q.returncode == 0
+    if then:
+        q = _spawn(cmd, n=then)
+        _, err = q.communicate(timeout=120)
+        assert q.returncode == 0, err
     else:
         assert main(cmd) == 0
     _same_as_reference(out, reference)
+    with RunReader(out) as r:  # each generation's ranks, and their designs add up
+        t, new = r.timing(), r.population()["new_analyses"]
+        counts = np.array([ranks or 1] * done + [then or 1] * (r.generations - done))
+        assert np.array_equal(t["n_ranks"], counts)
+        assert t["rank_designs"].shape == (r.generations, counts.max())
+        assert np.array_equal(t["rank_designs"].sum(axis=1), new)
+        assert int(r.attrs["n_ranks"]) == (then or 1)
 
 
 @pytest.mark.parametrize(
@@ -212,6 +228,8 @@ def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(tmp_path, m
         monkeypatch.setattr(cli, "WRITER_WAIT_SECONDS", 0.5)
         assert main(["resume", str(out)]) == 2
         assert "still running" in capsys.readouterr().err
+        assert main(["run", JOB, "--out", str(out), "--overwrite", "--quiet"]) == 2
+        assert "a run in progress cannot be overwritten" in capsys.readouterr().err
         with RunReader(out) as r:
             writer_pid = int(r.attrs["writer"].rpartition(":")[2])
         os.kill(writer_pid, signal.SIGKILL)  # the writer first: nobody closes the log

@@ -78,6 +78,7 @@ def test_generations_round_trip_through_the_writer_process(tmp_path):
         assert best["objective"] == row["objective"][1] and best["fitness"] == row["fitness"][1]
         assert best["generation"] == 3 and best["population"] == 0 and best["feasible"]
         assert r.f["populations/0/objective"].shape == (3, 4)  # trimmed to the commits
+        assert np.array_equal(t["n_ranks"], [2, 2, 2])
 
 
 def test_a_write_error_is_raised_once_with_the_childs_traceback(tmp_path):
@@ -258,3 +259,63 @@ def test_a_packed_pcg64_state_is_stored_as_its_json(tmp_path):
             again = np.random.default_rng()
             again.bit_generator.state = state
             assert np.array_equal(restored.random(4), again.random(4))
+
+
+def _timing_of(n, g):
+    t = RankTiming.zeros(n)
+    t.busy += np.arange(1, n + 1) * (g + 1)
+    t.designs += np.arange(1, n + 1)
+    return t
+
+
+def test_a_run_goes_on_with_more_ranks_then_with_fewer(tmp_path):
+    """Resumed on 3 ranks after 2, then on 1: the timing grows to 3 ranks (zeros where a
+    generation had fewer) and ``timing/n_ranks`` says which count ran each generation."""
+    out = tmp_path / "w.h5"
+    w = WriterProcess().create(out, {"job": "x", "seed": 1, "n_ranks": 2}, **SHAPES)
+    _write(w, 2)
+    w.close()
+    for n, rows in ((3, (2, 3)), (1, (4,))):
+        w = WriterProcess().reopen(out, {"n_ranks": n}, n_ranks=n)
+        for g in rows:
+            w.append_population(0, g, _row(g))
+            w.append_timing(g, _timing_of(n, g), 0.0)
+            w.commit(g + 1)
+        w.close()
+    with RunReader(out) as r:
+        t = r.timing()
+        assert r.generations == 5 and int(r.attrs["n_ranks"]) == 1
+        assert np.array_equal(t["n_ranks"], [2, 2, 3, 3, 1])
+        assert np.array_equal(t["rank_busy"][:2], [[0, 0, 0], [1, 2, 0]])
+        assert np.array_equal(t["rank_busy"][2:], [[3, 6, 9], [4, 8, 12], [5, 0, 0]])
+        assert np.array_equal(t["rank_designs"][:, 2], [0, 0, 3, 3, 0])
+        assert np.array_equal(r.population()["wall_time"], [0.5 + g for g in range(5)])
+
+
+def test_a_log_without_per_generation_rank_counts_gets_them_at_reopen(tmp_path):
+    import h5py
+
+    out = tmp_path / "w.h5"
+    w = WriterProcess().create(out, {"job": "x", "seed": 1, "n_ranks": 2}, **SHAPES)
+    _write(w, 2)
+    w.close()
+    with h5py.File(out, "r+") as f:  # as the logs before ``timing/n_ranks`` were
+        del f["timing/n_ranks"]
+    w = WriterProcess().reopen(out, n_ranks=2)
+    w.append_population(0, 2, _row(2))
+    w.append_timing(2, _timing(2), 0.0)
+    w.commit(3)
+    w.close()
+    with RunReader(out) as r:
+        assert np.array_equal(r.timing()["n_ranks"], [2, 2, 2])
+
+
+def test_timing_of_more_ranks_than_the_log_holds_is_an_error(tmp_path):
+    out = tmp_path / "w.h5"
+    w = WriterProcess().create(out, {"job": "x", "seed": 1}, **SHAPES)
+    w.append_population(0, 0, _row(0))
+    w.append_timing(0, _timing_of(3, 0), 0.0)
+    with pytest.raises(RunLogError, match="timing of 3 ranks, but the log has room for 2"):
+        w.commit(1)
+        w.close()
+    w.abandon()

@@ -34,6 +34,7 @@ from ..config import Job
 from ..driver import (
     RunResult,
     _progress_line,
+    _resumed_attrs,
     _rng_json,
     _status_of,
     has_generations,
@@ -187,7 +188,12 @@ class IslandRunner:
                     self.problem.names,
                 )
             repair(self.out)
-            writer.reopen(self.out)
+            r = self.router
+            attrs = {
+                **_resumed_attrs(r.n_ranks, r.library),
+                "island_ranks": json.dumps(r.island_ranks),
+            }
+            writer.reopen(self.out, attrs, r.n_ranks)
             writer.set_status("running")
         else:
             self._create_log(writer, compile_seconds)

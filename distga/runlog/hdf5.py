@@ -11,7 +11,9 @@ Layout (``format`` = "distga-run")::
                            peaks (G, P, p), new_analyses, cache_hits, best_index,
                            best_share, wall_time (G,), rng_state (G,) JSON bytes
     /timing/               rank_busy, rank_comm, rank_idle (G, n_ranks) [s],
-                           rank_designs (G, n_ranks), master_overhead (G,) [s]
+                           rank_designs (G, n_ranks), master_overhead (G,) [s],
+                           n_ranks (G,): the ranks each generation ran on (a run
+                           resumed on more ranks widens the others; fewer: zeros)
     /best/                 design, genome, objective, constraints, peaks,
                            generation, population, feasible
     /migrations            (M,) table: generation, source, target, genome, objective
@@ -212,15 +214,24 @@ class RunWriter:
         self.generations = 0
 
     @classmethod
-    def reopen(cls, path: str | os.PathLike, attrs: dict | None = None) -> RunWriter:
+    def reopen(
+        cls, path: str | os.PathLike, attrs: dict | None = None, n_ranks: int | None = None
+    ) -> RunWriter:
         """Open an existing, cleanly closed run log to append to it; ``attrs`` are set
-        before the switch to SWMR mode (which allows no new attributes)."""
+        before the switch to SWMR mode (which allows no new attributes or datasets).
+
+        ``n_ranks``: the rank count of the run that goes on, which may differ from the
+        one before: the per-rank timing datasets grow to the larger of the two (earlier
+        generations read zero for ranks they did not have; narrower rows are padded
+        with zeros), and ``timing/n_ranks`` records each generation's count.
+        """
         self = cls.__new__(cls)
         self.path = Path(path)
         self.f = h5py.File(self.path, "r+", libver="latest")
         self.generations = int(self.f.attrs["generations"])
         for k, v in (attrs or {}).items():
             self.f.attrs[k] = v
+        self._fit_timing(n_ranks)
         self._bind()
         self.f.swmr_mode = True
         return self
@@ -270,6 +281,7 @@ class RunWriter:
         t.create_dataset(
             "master_overhead", shape=(0,), maxshape=(None,), chunks=(1,), dtype=np.float64
         )
+        t.create_dataset("n_ranks", shape=(0,), maxshape=(None,), chunks=(1,), dtype=np.int64)
         b = f.create_group("best")
         b.create_dataset("design", data=np.full(n_var, np.nan))
         b.create_dataset("genome", data=np.zeros(genome_length, np.uint8))
@@ -304,6 +316,25 @@ class RunWriter:
         self._bind()
         f.flush()
         f.swmr_mode = True
+
+    def _fit_timing(self, n_ranks: int | None) -> None:
+        """Make room in ``timing/`` for ``n_ranks`` ranks (before SWMR: new datasets)."""
+        t = self.f["timing"]
+        if "n_ranks" not in t:  # a log from before the per-generation rank count
+            before = int(self.f.attrs["n_ranks"])
+            rows = t["master_overhead"].shape[0]
+            t.create_dataset(
+                "n_ranks", data=np.full(rows, before, np.int64), maxshape=(None,), chunks=(1,)
+            )
+        width = t["rank_busy"].shape[1]
+        if n_ranks is None or n_ranks <= width:
+            return
+        for name in _TIMING:
+            old = t[name][()]
+            del t[name]
+            new = np.zeros((old.shape[0], n_ranks), old.dtype)
+            new[:, :width] = old
+            t.create_dataset(name, data=new, maxshape=(None, n_ranks), chunks=(1, n_ranks))
 
     def _bind(self):
         f = self.f
@@ -364,11 +395,23 @@ class RunWriter:
 
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
         t = self._timing_rows
-        t["rank_busy"].put(row, timing.busy)
-        t["rank_comm"].put(row, timing.comm)
-        t["rank_idle"].put(row, timing.idle)
-        t["rank_designs"].put(row, timing.designs)
+        n = len(timing.busy)
+        width = t["rank_busy"].tail[0]
+        if n > width:
+            raise RunLogError(
+                f"timing of {n} ranks, but the log has room for {width} (reopen it with n_ranks)"
+            )
+        for name, v in (
+            ("rank_busy", timing.busy),
+            ("rank_comm", timing.comm),
+            ("rank_idle", timing.idle),
+            ("rank_designs", timing.designs),
+        ):
+            if n < width:  # a resumed run on fewer ranks than before
+                v = np.concatenate([v, np.zeros(width - n, t[name].dtype)])
+            t[name].put(row, v)
         t["master_overhead"].put(row, master_overhead)
+        t["n_ranks"].put(row, n)
 
     def append_migration_rng(self, row: int, state: bytes) -> None:
         self._timing_rows["migration_rng_state"].put(row, state)

@@ -309,9 +309,10 @@ class WriterProcess:
         self._answers()
         return self
 
-    def reopen(self, path) -> WriterProcess:
+    def reopen(self, path, attrs: dict | None = None, n_ranks: int | None = None) -> WriterProcess:
+        """Open a closed run log to go on with it (``RunWriter.reopen``)."""
         self.path = path
-        self._call("reopen", str(path), reply=True)
+        self._call("reopen", str(path), attrs or {}, n_ranks, reply=True)
         self._answers()
         return self
 
@@ -481,7 +482,9 @@ def _serve(rfd: int, wfd: int) -> int:
                         path, attrs = args
                         writer = RunWriter(path, {**attrs, "writer": writer_identity()}, **kwargs)
                     elif op == "reopen":
-                        writer = RunWriter.reopen(*args, attrs={"writer": writer_identity()})
+                        path, attrs, n_ranks = args
+                        attrs = {**attrs, "writer": writer_identity()}
+                        writer = RunWriter.reopen(path, attrs=attrs, n_ranks=n_ranks)
                     elif op == "set_status":
                         closing = i + 1 < len(ops) and ops[i + 1][0] == "close"
                         writer.set_status(*args, flush=not closing)  # close flushes anyway
