@@ -28,13 +28,29 @@ class UsageError(Exception):
     """Bad input found before any compute: one line, exit code 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as ``UsageError`` (one line, exit code 2)."""
+
+    def error(self, message: str):
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
+def _seed(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an integer; allowed: an integer in 0..{2**63 - 1}"
+        ) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="distga", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="distga", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run a job file")
     r.add_argument("job", help="job file (TOML)")
     r.add_argument("--out", required=True, help="run log to write (HDF5)")
-    r.add_argument("--seed", type=int, default=None, help="override the job's seed")
+    r.add_argument("--seed", type=_seed, default=None, help="override the job's seed")
     r.add_argument(
         "--set",
         action="append",
@@ -65,17 +81,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _check_out(path: Path, resume: bool, overwrite: bool) -> None:
-    if path.suffix == "" and path.is_dir():
-        raise UsageError(f"--out {path}: is a folder; give a file name")
+def _check_out(path: Path, resume: bool, overwrite: bool, label: str = "--out") -> None:
+    if path.is_dir():
+        raise UsageError(f"{label} {path}: is a folder; give a file name")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
-        raise UsageError(f"--out {path}: folder {parent} does not exist")
+        raise UsageError(f"{label} {path}: folder {parent} does not exist")
     if not os.access(parent, os.W_OK):
-        raise UsageError(f"--out {path}: folder {parent} is not writable")
+        raise UsageError(f"{label} {path}: folder {parent} is not writable")
     if resume:
         if not path.exists():
-            raise UsageError(f"--out {path}: no run log to resume")
+            raise UsageError(f"{label} {path}: no run log to resume")
         return
     if path.exists() and not overwrite:
         raise UsageError(
@@ -119,8 +135,8 @@ def prepare_run(args) -> tuple:
     """Validate everything a run needs; returns (job, out, resume). Raises UsageError."""
     if args.command == "resume":
         out = Path(args.run)
-        _check_out(out, True, False)
-        _wait_for_writer(out)
+        _check_out(out, True, False, label="resume")
+        _wait_for_writer(out, label="resume")
         return _resume_job(out, None, [], None), out, True
     out = Path(args.out)
     _check_out(out, args.resume, args.overwrite)
@@ -133,11 +149,17 @@ def prepare_run(args) -> tuple:
         job = load_job(args.job, args.overrides, args.seed)
     except JobError as e:
         raise UsageError(str(e)) from None
+    if Path(args.job).exists() and out.exists() and Path(args.job).samefile(out):
+        raise UsageError(f"--out {out}: is the job file {args.job}")
+    from .driver import check_warm_log
+
     for w in args.warm_cache:
         try:
-            RunReader(w).close()
+            check_warm_log(job, w)
         except RunLogError as e:
             raise UsageError(f"--warm-cache: {e}") from None
+        except (ValueError, JobError) as e:
+            raise UsageError(str(e)) from None
     from .problems import make_problem
 
     try:
@@ -237,7 +259,7 @@ def _launcher_rank() -> int:
     return 0
 
 
-def _wait_for_writer(path: Path, doing: str = "resumed") -> None:
+def _wait_for_writer(path: Path, doing: str = "resumed", label: str = "--out") -> None:
     """Wait for a writer process still closing ``path``; refuse one that keeps writing
     (a run in progress cannot be ``doing``: resumed, or overwritten)."""
     try:
@@ -249,7 +271,7 @@ def _wait_for_writer(path: Path, doing: str = "resumed") -> None:
     while writer_state(identity) == "alive":
         if time.monotonic() > deadline:
             raise UsageError(
-                f"--out {path}: its writer (process {identity}) is still running; "
+                f"{label} {path}: its writer (process {identity}) is still running; "
                 f"a run in progress cannot be {doing}"
             )
         time.sleep(0.05)
@@ -265,7 +287,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as e:
+        if _launcher_rank() == 0:  # under mpiexec every rank parses; one says so
+            print(f"distga: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
     if args.command in ("info", "bench") and _launcher_rank() != 0:
         return 0  # under mpiexec, one copy is enough
     if args.command == "info":

@@ -9,6 +9,7 @@ writes the resolved job back as TOML (the text stored in every run log).
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +19,8 @@ import tomllib
 
 from .cache import SCOPES
 from .ga import SELECTIONS, FitnessConfig, GAConfig
-from .problems.suspension import VARIANTS
+from .problems.analytic import MAX_VARIABLES, MAX_WORK
+from .problems.suspension import MAX_REPEAT, MAX_STEPS, VARIANTS
 
 
 class JobError(ValueError):
@@ -55,23 +57,30 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "variant": Key(str, "active", "active or passive", VARIANTS),
         "dt": Key(float, 0.0025, "a step > 0 [s]", _POS),
         "t_end": Key(float, 5.0, "a horizon > 0 [s], a whole number of steps", _POS),
-        "repeat": Key(int, 1, "an integer >= 1", _between(1, math.inf)),
-        "n_var": Key(int, 8, "an integer >= 1 (analytic problem)", _between(1, 1000)),
-        "work": Key(int, 0, "an integer >= 0 (analytic problem cost)", _between(0, math.inf)),
+        "repeat": Key(int, 1, f"an integer in 1..{MAX_REPEAT}", _between(1, MAX_REPEAT)),
+        "n_var": Key(
+            int,
+            8,
+            f"an integer in 1..{MAX_VARIABLES} (analytic problem)",
+            _between(1, MAX_VARIABLES),
+        ),
+        "work": Key(
+            int, 0, f"an integer in 0..{MAX_WORK} (analytic problem cost)", _between(0, MAX_WORK)
+        ),
         "bounds": Key(dict, {}, "a table {variable = [lower, upper]}"),
     },
     "ga": {
-        "population": Key(int, 100, "an integer >= 2", _between(2, 10**7)),
+        "population": Key(int, 100, "an integer in 2..10000000", _between(2, 10**7)),
         "bits_per_variable": Key(int, 6, "an integer in 1..30", _between(1, 30)),
         "gray": Key(bool, False, "true or false"),
         "selection": Key(str, "rank", " or ".join(SELECTIONS), SELECTIONS),
         "rank_pressure": Key(float, 1.8, "in [1, 2]", _between(1, 2)),
-        "tournament_size": Key(int, 2, "an integer >= 1", _between(1, 10**6)),
+        "tournament_size": Key(int, 2, "an integer in 1..1000000", _between(1, 10**6)),
         "crossover_probability": Key(float, 1.0, "in [0, 1]", _between(0, 1)),
         "mutation_probability": Key(float, 0.002, "in [0, 1]", _between(0, 1)),
         "elitism": Key(int, 0, "an integer in 0..population-1", _between(0, 10**7)),
         "stop_share": Key(float, 0.3, "in (0, 1]", _between(0, 1, lo_open=True)),
-        "max_generations": Key(int, 500, "an integer >= 1", _between(1, 10**9)),
+        "max_generations": Key(int, 500, "an integer in 1..1000000000", _between(1, 10**9)),
         "target_objective": Key(float, None, "a finite number (omit for none)", math.isfinite),
     },
     "fitness": {
@@ -95,9 +104,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         ),
     },
     "islands": {
-        "count": Key(int, 1, "an integer >= 1", _between(1, 10**4)),
-        "migration_interval": Key(int, 5, "an integer >= 1 (generations)", _between(1, 10**9)),
-        "migrants": Key(int, 2, "an integer >= 0", _between(0, 10**6)),
+        "count": Key(int, 1, "an integer in 1..10000", _between(1, 10**4)),
+        "migration_interval": Key(
+            int, 5, "an integer in 1..1000000000 (generations)", _between(1, 10**9)
+        ),
+        "migrants": Key(int, 2, "an integer in 0..ga.population", _between(0, 10**7)),
         "topology": Key(str, "ring", " or ".join(TOPOLOGIES), TOPOLOGIES),
         "edges": Key(list, [], "a list of [source, target] island pairs (topology = edges)"),
         "emigrants": Key(str, "best", " or ".join(EMIGRANTS), EMIGRANTS),
@@ -107,7 +118,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
 }
 TOP_LEVEL = {
-    "seed": Key(int, 0, "an integer >= 0", _between(0, 2**63 - 1)),
+    "seed": Key(int, 0, f"an integer in 0..{2**63 - 1}", _between(0, 2**63 - 1)),
     "name": Key(str, "", "a string"),
 }
 
@@ -232,7 +243,13 @@ def _cross_checks(v: dict) -> None:
             f"0..{ga['population'] - 1} (below ga.population)"
         )
     if prob["kind"] == "suspension":
-        n = round(prob["t_end"] / prob["dt"])
+        ratio = prob["t_end"] / prob["dt"]
+        if not ratio <= MAX_STEPS + 0.5:
+            raise JobError(
+                f"problem.t_end / problem.dt: {ratio:.6g} steps is out of range; allowed: at "
+                f"most {MAX_STEPS} steps (t_end {prob['t_end']}, dt {prob['dt']})"
+            )
+        n = round(ratio)
         if n < 1 or abs(n * prob["dt"] - prob["t_end"]) > 1e-9 * prob["t_end"]:
             raise JobError(
                 f"problem.t_end: {prob['t_end']} is not a whole number of steps "
@@ -262,7 +279,10 @@ def _cross_checks(v: dict) -> None:
             if (
                 not isinstance(e, list)
                 or len(e) != 2
-                or not all(isinstance(i, int) and 0 <= i < isl["count"] for i in e)
+                or not all(
+                    isinstance(i, int) and not isinstance(i, bool) and 0 <= i < isl["count"]
+                    for i in e
+                )
             ):
                 raise JobError(
                     f"islands.edges: each edge must be [source, target] with islands "
@@ -299,13 +319,22 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
         if not section:
             raw[key] = value
             continue
+        if section in TOP_LEVEL or not isinstance(raw.setdefault(section, {}), dict):
+            raise JobError(
+                f"--set {text!r}: {section} is not a section; "
+                f"allowed: {', '.join(TOP_LEVEL)} or a [section] key, e.g. ga.population=50"
+            )
         if "." in key:  # problem.bounds.k1=[..]
             sub, _, leaf = key.partition(".")
-            raw.setdefault(section, {})
-            raw[section][sub] = dict(raw[section].get(sub, {}))
-            raw[section][sub][leaf] = value
+            table = raw[section].get(sub, {})
+            if not isinstance(table, dict) or "." in leaf:
+                raise JobError(
+                    f"--set {text!r}: {section}.{sub} is not a table of plain keys "
+                    "(the one such table is problem.bounds, e.g. problem.bounds.k1=[0, 1e5])"
+                )
+            raw[section][sub] = {**table, leaf: value}
         else:
-            raw.setdefault(section, {})[key] = value
+            raw[section][key] = value
     return raw
 
 
@@ -339,8 +368,8 @@ def _toml_value(v: Any) -> str:
         return "true" if v else "false"
     if isinstance(v, (int, float)):
         return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, str):  # a TOML basic string: JSON's escapes are TOML's
+        return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise TypeError(v)

@@ -304,28 +304,30 @@ class Runner:
 
     def prefill_cache(self) -> None:
         """Fill the cache from earlier runs' logs of the same problem (``--warm-cache``)."""
-        if not self.warm_logs:
-            return
-        if self.cache.scope != "run":
-            raise ValueError('--warm-cache needs cache.scope = "run"')
-        mine = (self.problem.describe(), self.config.bits_per_variable, self.config.gray)
         for path in self.warm_logs:
+            check_warm_log(self.job, path)
             with RunReader(path) as r:
-                other = job_from_text(r.job)
-                theirs = (
-                    make_problem(other.problem_spec()).describe(),
-                    other.ga_config().bits_per_variable,
-                    other.ga_config().gray,
-                )
-                if theirs != mine or other.problem_spec() != self.job.problem_spec():
-                    raise ValueError(
-                        f"--warm-cache {path}: a different problem or encoding "
-                        f"({theirs[0]}, bits {theirs[1]}, gray {theirs[2]})"
-                    )
                 for isl in range(r.n_islands):
                     d = r.population(isl)
                     for i in range(r.generations):
                         self.cache.add_generation(d["genomes"][i], _evaluation(d, i))
+
+
+def check_warm_log(job: Job, path) -> None:
+    """Raise ``ValueError`` unless the run log at ``path`` can warm ``job``'s cache: the
+    same problem and encoding, and a cache of scope ``run``."""
+    if job.section("cache")["scope"] != "run":
+        raise ValueError('--warm-cache needs cache.scope = "run"')
+    with RunReader(path) as r:
+        other = job_from_text(r.job)
+    theirs = (other.problem_spec(), other.ga_config().bits_per_variable, other.ga_config().gray)
+    mine = (job.problem_spec(), job.ga_config().bits_per_variable, job.ga_config().gray)
+    if theirs != mine:
+        raise ValueError(
+            f"--warm-cache {path}: a different problem or encoding "
+            f"({theirs[0]}, bits {theirs[1]}, gray {theirs[2]}; this job: {mine[0]}, "
+            f"bits {mine[1]}, gray {mine[2]})"
+        )
 
 
 def with_writer(body: Callable[[WriterProcess], RunResult]) -> RunResult:

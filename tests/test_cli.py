@@ -1,5 +1,6 @@
 """The distga command, job files and the run log: behaviour and bad input."""
 
+import json
 import os
 
 import h5py
@@ -12,6 +13,7 @@ from distga.config import JobError, job_from_text, load_job
 from distga.runlog import RunReader
 
 ACTIVE = str(REPO / "jobs" / "paper-active.toml")
+PASSIVE = str(REPO / "jobs" / "paper-passive.toml")
 QUICK = ["--set", "ga.population=30", "--set", "ga.max_generations=6", "--quiet"]
 
 
@@ -127,6 +129,13 @@ def test_progress_lines_and_summary(tmp_path, capsys):
     assert "gen " not in capsys.readouterr().out
 
 
+def test_the_stored_job_text_keeps_any_string():
+    name = 'a\nb "q" \\ \t\x7f\x01 é'
+    job = job_from_text(f"name = {json.dumps(name)}\nseed = 3")
+    assert job.values["name"] == name
+    assert job_from_text(job.text()).values == job.values
+
+
 def test_seed_flag_and_set_override_job_values(tmp_path):
     job = load_job(
         ACTIVE, ["ga.population=50", "cache.scope=none", "problem.bounds.k1=[9000, 80000]"], 7
@@ -155,6 +164,10 @@ def _catalogue(tmp_path):
     foreign = bad / "foreign.h5"
     with h5py.File(foreign, "w") as f:
         f["x"] = 1
+    newer = bad / "newer.h5"
+    newer.write_bytes(data)
+    with h5py.File(newer, "r+") as f:
+        f.attrs["format_version"] = 999
     out = str(tmp_path / "new.h5")
     return [
         (["run", str(bad / "nope.toml"), "--out", out], "not found"),
@@ -184,6 +197,24 @@ def _catalogue(tmp_path):
         (["resume", str(trunc)], "truncated"),
         (["resume", str(foreign)], "not a distga run log"),
         (["run", ACTIVE, "--out", str(foreign), "--resume"], "not a distga run log"),
+        (["run", ACTIVE, "--out", out, "--set", "ga.population.x=5"], "is not a table"),
+        (["run", ACTIVE, "--out", out, "--set", "seed.x=1"], "seed is not a section"),
+        (["run", ACTIVE, "--out", out, "--set", "problem.dt=1e-300"], "at most 1000000 steps"),
+        (["run", ACTIVE, "--out", out, "--set", "problem.t_end=1e300"], "at most 1000000 steps"),
+        (["run", ACTIVE, "--out", out, "--set", f"problem.repeat={2**64}"], "1..1000000"),
+        (["run", ACTIVE, "--out", out, "--set", "ga.population=10000001"], "2..10000000"),
+        (["run", ACTIVE, "--out", out, "--seed", str(2**63)], "0..9223372036854775807"),
+        (
+            ["run", job("e.toml", "[islands]\ncount = 2\ntopology = 'edges'\nedges = [[true, 0]]")]
+            + ["--out", out],
+            "islands.edges",
+        ),
+        (["run", PASSIVE, "--out", out, "--warm-cache", str(tmp_path / "ok.h5")], "different"),
+        (["run", job("j.toml", ""), "--out", str(bad / "j.toml"), "--overwrite"], "the job file"),
+        (["resume", str(bad / "nope.h5")], "resume "),
+        (["info", str(newer)], "format_version 999"),
+        (["frob"], "invalid choice: 'frob'"),
+        (["run", ACTIVE, "--out", out, "--seed", "abc"], "'abc' is not an integer; allowed"),
     ], out
 
 
@@ -202,7 +233,7 @@ def test_bad_input_catalogue_one_rank(tmp_path, capsys):
 @pytest.mark.mpi
 def test_bad_input_catalogue_two_ranks(tmp_path):
     cases, out = _catalogue(tmp_path)
-    for argv, message in cases[::3] + cases[10:12]:
+    for argv, message in cases[::3] + cases[10:12] + cases[-2:]:  # argparse's errors too
         r = run(argv, n=2, timeout=60)
         assert r.returncode == 2, (argv, r.stderr)
         assert message in r.stderr and r.stderr.count("distga: error:") == 1, (argv, r.stderr)

@@ -7,6 +7,9 @@ import numpy as np
 from ._analytic_kernel import analytic_batch
 from .base import Evaluation, check_designs
 
+MAX_VARIABLES = 1000
+MAX_WORK = 10**9  # about a second a design
+
 
 class AnalyticProblem:
     """Rippled bowl in ``n_var`` variables on [0, 10] each, one linear constraint.
@@ -25,10 +28,10 @@ class AnalyticProblem:
     lanes = 1  # designs are analysed one at a time: any chunk size costs the same per design
 
     def __init__(self, n_var: int = 8, work: int = 0) -> None:
-        if not (isinstance(n_var, int) and n_var >= 1):
-            raise ValueError(f"n_var must be an integer >= 1; got {n_var!r}")
-        if not (isinstance(work, int) and work >= 0):
-            raise ValueError(f"work must be an integer >= 0; got {work!r}")
+        if not (isinstance(n_var, int) and 1 <= n_var <= MAX_VARIABLES):
+            raise ValueError(f"n_var must be an integer in 1..{MAX_VARIABLES}; got {n_var!r}")
+        if not (isinstance(work, int) and 0 <= work <= MAX_WORK):
+            raise ValueError(f"work must be an integer in 0..{MAX_WORK}; got {work!r}")
         self.names = tuple(f"x{i + 1}" for i in range(n_var))
         self.lower = np.zeros(n_var)
         self.upper = np.full(n_var, 10.0)

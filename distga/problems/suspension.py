@@ -11,6 +11,9 @@ from ..model.kernels import LANES
 from .base import Evaluation, check_designs
 
 VARIANTS = ("active", "passive")
+MAX_STEPS = 10**6  # RK4 steps of a horizon (the paper: 2000)
+MAX_REPEAT = 10**6  # the cost knob: analyses of each design
+
 CONSTRAINT_NAMES = (
     "g1_acc",
     "g2_front_tyre",
@@ -68,11 +71,17 @@ class SuspensionProblem:
             raise ValueError(f"dt must be a positive number of seconds; got {dt!r}")
         if not (isinstance(t_end, (int, float)) and math.isfinite(t_end) and t_end > 0):
             raise ValueError(f"t_end must be a positive number of seconds; got {t_end!r}")
-        n_steps = round(t_end / dt)
+        ratio = t_end / dt
+        if not ratio <= MAX_STEPS + 0.5:
+            raise ValueError(
+                f"t_end / dt must be at most {MAX_STEPS} steps (the road tables hold every "
+                f"step); got {ratio:.6g} (t_end {t_end}, dt {dt})"
+            )
+        n_steps = round(ratio)
         if n_steps < 1 or abs(n_steps * dt - t_end) > 1e-9 * t_end:
             raise ValueError(f"t_end ({t_end}) must be a whole number of steps dt ({dt})")
-        if not (isinstance(repeat, int) and repeat >= 1):
-            raise ValueError(f"repeat must be an integer >= 1; got {repeat!r}")
+        if not (isinstance(repeat, int) and 1 <= repeat <= MAX_REPEAT):
+            raise ValueError(f"repeat must be an integer in 1..{MAX_REPEAT}; got {repeat!r}")
         self.variant = variant
         self.dt = float(dt)
         self.t_end = float(t_end)

@@ -508,6 +508,13 @@ def _open_read(path) -> h5py.File:
     if fmt != FORMAT:
         f.close()
         raise RunLogError(f"{p}: not a distga run log (attribute 'format' is not {FORMAT!r})")
+    version = f.attrs.get("format_version")
+    if not (isinstance(version, (int, np.integer)) and 1 <= version <= FORMAT_VERSION):
+        f.close()
+        raise RunLogError(
+            f"{p}: format_version {_plain(version)!r} is not one this distga reads "
+            f"(1..{FORMAT_VERSION}); a newer distga wrote it?"
+        )
     return f
 
 
