@@ -290,8 +290,12 @@ def _main(argv: list[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
     except UsageError as e:
-        if _launcher_rank() == 0:  # under mpiexec every rank parses; one says so
-            print(f"distga: error: {e}", file=sys.stderr)
+        # under mpiexec every rank parses: rank 0 says so and exits 2; the others exit 0
+        # (before MPI starts), as Open MPI's launcher kills the rest of a job, rank 0's
+        # message unwritten, when a rank ends with an error first
+        if _launcher_rank() != 0:
+            return 0
+        print(f"distga: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     if args.command in ("info", "bench") and _launcher_rank() != 0:
         return 0  # under mpiexec, one copy is enough
