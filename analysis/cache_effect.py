@@ -16,6 +16,7 @@ from common import (
     parser,
     pyplot,
     save_figure,
+    skip,
     write_csv,
     write_text,
 )
@@ -30,14 +31,21 @@ def group_key(run) -> str:
 
 def main() -> None:
     args = parser(__doc__).parse_args()
-    out = out_dir(args.out)
     groups: dict[str, dict] = {}
     for run in load_runs(args.runs):
-        groups.setdefault(group_key(run), {})[run.scope] = run
+        scopes = groups.setdefault(group_key(run), {})
+        if run.scope in scopes:  # one row a scope: a repeat of a run adds nothing
+            skip(run, f"the same job, seed and scope as {scopes[run.scope].path}")
+            continue
+        scopes[run.scope] = run
+    out = out_dir(args.out)
+    names = [
+        f"{next(iter(g.values())).name} seed {next(iter(g.values())).seed}" for g in groups.values()
+    ]
     header = ["group", "scope", "generations", "analyses", "cache hits", "wall [s]"]
     header += ["analyses / none", "wall / none", "identical history"]
     rows = []
-    for scopes in groups.values():
+    for i, scopes in enumerate(groups.values()):
         ref = scopes.get("none")
         first = next(iter(scopes.values()))
         same = all(
@@ -49,7 +57,9 @@ def main() -> None:
             r = scopes[s]
             hits = int(sum(int(p["cache_hits"].sum()) for p in r.pops))
             ratio = (r.analyses / ref.analyses, r.wall / ref.wall) if ref else (None, None)
-            group = f"{first.name} seed {first.seed}"
+            group = names[i]
+            if names.count(group) > 1:  # the same name and seed, other overrides
+                group += f" (setup {names[: i + 1].count(group)})"
             rows.append([group, s, r.generations, r.analyses, hits, r.wall, *ratio, same])
     for label, s in (("paper GA (no table)", "none"), ("paper GA (search table)", "generation")):
         g, n, cpu = TABLE3_STATS[label]

@@ -99,7 +99,16 @@ class Run:
 
     @property
     def variant(self) -> str:
-        return self.job.values["problem"]["variant"]
+        """The suspension's variant (active, passive), or the problem's kind for others."""
+        p = self.job.values["problem"]
+        return p["variant"] if p["kind"] == "suspension" else p["kind"]
+
+    @property
+    def setup(self) -> str:
+        """The job apart from its seed (and the parallel layout, which changes no result):
+        runs with the same setup are seeds of one study."""
+        values = {k: v for k, v in self.job.values.items() if k not in ("seed", "parallel")}
+        return repr(sorted(values.items()))
 
     @property
     def scope(self) -> str:
@@ -149,18 +158,45 @@ def load_run(path, label: str | None = None) -> Run:
         )
 
 
-def load_runs(paths) -> list[Run]:
-    """Load run logs; labels are the file stems (made unique with the parent folder)."""
+def unique_labels(paths: list[Path]) -> list[str]:
+    """Each path's shortest tail of folders and file stem that no other path shares
+    (the stem alone where it is unique); a file given twice gets ``#2``, ``#3``..."""
+    parts = [(*p.resolve().parent.parts, p.stem) for p in paths]
+    labels = []
+    for pt in parts:
+        k = 1
+        while k < len(pt) and any(o != pt and o[-k:] == pt[-k:] for o in parts):
+            k += 1
+        labels.append("/".join(pt[-k:]).lstrip("/"))
+    seen: dict[str, int] = {}
+    for i, label in enumerate(labels):
+        seen[label] = seen.get(label, 0) + 1
+        if seen[label] > 1:
+            labels[i] = f"{label} #{seen[label]}"
+    return labels
+
+
+def load_runs(paths, skip_empty: bool = True) -> list[Run]:
+    """Load run logs, labelled by ``unique_labels``; a run without a committed generation
+    (killed before its first) is skipped with a note on stderr, and none left is an error."""
     paths = [Path(p) for p in paths]
-    stems = [p.stem for p in paths]
     runs = []
-    for p in paths:
-        label = p.stem if stems.count(p.stem) == 1 else f"{p.parent.name}/{p.stem}"
+    for p, label in zip(paths, unique_labels(paths)):
         try:
-            runs.append(load_run(p, label))
+            run = load_run(p, label)
         except RunLogError as e:
             sys.exit(f"error: {e}")
+        if skip_empty and run.generations == 0:
+            print(f"note: skipped {p}: no committed generation ({run.status})", file=sys.stderr)
+            continue
+        runs.append(run)
+    if not runs:
+        sys.exit("error: no run with a committed generation among the files given")
     return runs
+
+
+def skip(run: Run, why: str) -> None:
+    print(f"note: skipped {run.path}: {why}", file=sys.stderr)
 
 
 def best_track(pop: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -188,8 +224,22 @@ def parser(doc: str, runs: bool = True) -> argparse.ArgumentParser:
 
 
 def out_dir(path: Path) -> Path:
+    """The output folder, made if missing; a file of that name is an error."""
+    if path.exists() and not path.is_dir():
+        sys.exit(f"error: --out {path}: exists and is not a folder")
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{v} is out of range; allowed: an integer >= 1")
+    return v
 
 
 def pyplot():

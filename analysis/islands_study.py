@@ -2,7 +2,8 @@
 
 Runs ``--seeds`` seeds of each layout (1 island of P, 2 of P/2, 4 of P/4) for a
 fixed number of generations with no cache, so every layout spends exactly
-generations x P analyses, and prints best f (median, best) and analyses.
+generations x P analyses, and prints best f (median, best) and analyses. A run whose best
+design is infeasible counts as best f = inf (it ranks below every feasible one).
 
     python analysis/islands_study.py --seeds 10 --out-dir runs/islands [--ranks 2]
 """
@@ -31,6 +32,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out-dir", type=Path, required=True)
     ap.add_argument("--ranks", type=int, default=1)
     args = ap.parse_args(argv)
+    if args.seeds < 1:
+        ap.error("--seeds: allowed: an integer >= 1")
+    for k in args.islands:
+        if k < 1 or args.population % k:
+            ap.error(
+                f"--islands {k}: the total --population {args.population} must split evenly "
+                "into that many islands (the same total size for every layout)"
+            )
     args.out_dir.mkdir(parents=True, exist_ok=True)
     lines = [
         "| layout | best f median | best f best | best f worst | feasible | analyses |",
@@ -63,15 +72,16 @@ def main(argv=None) -> int:
             ]
             if args.ranks > 1:
                 cmd = [str(BIN / "mpiexec"), "-n", str(args.ranks)] + cmd
-            subprocess.run(cmd, check=True)
+            if subprocess.run(cmd).returncode != 0:
+                return 1  # distga printed why
             with RunReader(out) as r:
                 b = r.best()
-                fs.append(b["objective"])
+                fs.append(b["objective"] if b["feasible"] else np.inf)
                 feas.append(b["feasible"])
                 analyses.append(
                     sum(int(r.dataset(i, "new_analyses").sum()) for i in range(r.n_islands))
                 )
-        f = np.array(fs)
+        f = np.array(fs)  # an infeasible best counts as +inf: it ranks below every feasible
         lines.append(
             f"| {k} x {args.population // k} | {np.median(f):.4f} | {f.min():.4f} | "
             f"{f.max():.4f} | {np.mean(feas):.0%} | {int(np.median(analyses))} |"

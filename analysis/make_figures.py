@@ -16,7 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from common import load_runs
+from common import load_runs, positive_int
 
 REPO = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
@@ -34,8 +34,8 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--seeds", type=int, default=20, help="seeds of the study (default 20)")
-    p.add_argument("--cache-seeds", type=int, default=3, help="seeds of the cache set (3)")
+    p.add_argument("--seeds", type=positive_int, default=20, help="seeds of the study (default 20)")
+    p.add_argument("--cache-seeds", type=positive_int, default=3, help="seeds of the cache set (3)")
     p.add_argument("--set", action="append", default=[], help="job override for every run")
     p.add_argument("--overwrite", action="store_true", help="run every run log again")
     p.add_argument("--ranks", type=int, default=1, help="MPI ranks per run (default 1)")

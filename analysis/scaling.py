@@ -25,6 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from distga.config import job_from_text  # noqa: E402
 from distga.perfmodel import (  # noqa: E402
     Figures,
     amdahl_fit,
@@ -32,15 +33,37 @@ from distga.perfmodel import (  # noqa: E402
     efficiency,
     master_bound_ranks,
 )
-from distga.runlog import RunReader  # noqa: E402
+from distga.runlog import RunLogError, RunReader  # noqa: E402
 
 PREDICT = (16, 64, 256, 1024)
 
 
+def _setup(r) -> tuple:
+    """What must agree between the runs of one scaling study: the problem and the GA but
+    its population (weak scaling scales it)."""
+    job = job_from_text(r.job).values
+    ga = {k: v for k, v in job["ga"].items() if k != "population"}
+    return repr(job["problem"]), repr(sorted(ga.items())), repr(job["cache"])
+
+
 def load(paths):
-    rows = []
+    rows, setups = [], set()
     for p in paths:
-        with RunReader(p) as r:
+        try:
+            r = RunReader(p)
+        except RunLogError as e:
+            sys.exit(f"error: {e}")
+        with r:
+            if r.n_islands > 1:
+                sys.exit(f"error: {p}: an island run; scaling.py reads one-population runs")
+            if r.generations == 0:
+                sys.exit(f"error: {p}: no committed generation")
+            setups.add(_setup(r))
+            if len(setups) > 1:
+                sys.exit(
+                    f"error: {p}: another problem, GA or cache than the runs before it; "
+                    "give the runs of one job (any rank counts and populations)"
+                )
             pop = r.population(0)
             t = r.timing()
             rows.append(
@@ -87,8 +110,10 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--title", default="")
     args = ap.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
     rows = load(args.runs)
+    if args.out.exists() and not args.out.is_dir():
+        sys.exit(f"error: --out {args.out}: exists and is not a folder")
+    args.out.mkdir(parents=True, exist_ok=True)
     ranks = np.array([r["ranks"] for r in rows])
     secs = np.array([r["seconds"] for r in rows])
     base = rows[0]

@@ -87,9 +87,13 @@ def main(argv=None) -> int:
     label = args.label or ("weak" if args.weak else "strong")
     base_pop = None
     if args.weak:
-        from distga.config import load_job
+        from distga.config import JobError, load_job
 
-        base_pop = load_job(args.job, args.overrides).values["ga"]["population"]
+        try:
+            base_pop = load_job(args.job, args.overrides).values["ga"]["population"]
+        except JobError as e:
+            sys.stderr.write(f"distga: error: {e}\n")
+            return 2
     best: dict[int, dict] = {}
     seconds: dict[int, list[float]] = {n: [] for n in args.ranks}  # each repeat's run
     ceilings: dict[int, list[float]] = {n: [] for n in args.ranks}

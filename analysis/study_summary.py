@@ -1,13 +1,25 @@
 """Summary of a multi-seed study: per job, the spread of the runs against the paper's.
 
-For each job (by name): min, median, max and mean over the runs of the best design's f,
+For each job (runs of the same job file and overrides, apart from the seed; finished runs
+of the paper's suspension only, the others are skipped with a note): min, median, max and
+mean over the runs of the best design's f,
 generations, analyses and wall time, and the share of runs whose best design is feasible;
 beside the paper's five active runs (Table 2) or its passive GA run (Table 3, search table).
 Writes study.md and study.csv (job, source, runs, quantity, min, median, max, mean).
 """
 
 import numpy as np
-from common import load_runs, markdown, out_dir, paper_columns, parser, write_csv, write_text
+from common import (
+    FINISHED,
+    load_runs,
+    markdown,
+    out_dir,
+    paper_columns,
+    parser,
+    skip,
+    write_csv,
+    write_text,
+)
 
 QUANTITIES = (("f", "best f [m/s^2]"), ("generations", "generations"), ("analyses", "analyses"))
 QUANTITIES += (("wall_s", "time [s] (paper: CPU)"), ("feasible", "feasible share"))
@@ -23,13 +35,24 @@ def stats(cols: list[dict], key: str) -> list:
 
 def main() -> None:
     args = parser(__doc__).parse_args()
-    out = out_dir(args.out)
     groups: dict[str, list] = {}
     for run in load_runs(args.runs):
-        groups.setdefault(run.name, []).append(run)
+        if run.variant not in ("active", "passive"):
+            skip(run, f"a {run.variant} problem, not the paper's suspension")
+        elif run.status not in FINISHED:
+            skip(run, f"not finished (status {run.status})")
+        else:
+            groups.setdefault(run.setup, []).append(run)
+    if not groups:
+        raise SystemExit("error: no finished run of the paper's suspension problem")
+    names = [g[0].name for g in groups.values()]
+    out = out_dir(args.out)
     text, csv_rows = "", []
-    for name, runs in groups.items():
+    for i, runs in enumerate(groups.values()):
         variant = runs[0].variant
+        name = runs[0].name
+        if names.count(name) > 1:  # one job name, other overrides: told apart by number
+            name += f" (setup {names[: i + 1].count(name)})"
         paper = paper_columns(variant)
         if variant == "passive":
             paper = [c for c in paper if c["label"] == "paper GA (search table)"]

@@ -13,7 +13,9 @@ from common import (
     out_dir,
     paper_columns,
     parser,
+    positive_int,
     profile_label,
+    skip,
     write_csv,
     write_text,
 )
@@ -34,10 +36,13 @@ def quantities(col: dict, names) -> list[tuple[str, object]]:
 
 def main() -> None:
     p = parser(__doc__)
-    p.add_argument("--digits", type=int, default=6, help="significant digits in tables.md")
+    p.add_argument("--digits", type=positive_int, default=6, help="significant digits in tables.md")
     args = p.parse_args()
-    out = out_dir(args.out)
     runs = load_runs(args.runs)
+    for r in runs:
+        if r.variant not in TITLES:
+            skip(r, f"a {r.variant} problem, not the paper's suspension")
+    out = out_dir(args.out)
     text, csv_rows = "", []
     for variant, names in (("active", ACTIVE_NAMES), ("passive", PASSIVE_NAMES)):
         cols = []
@@ -50,7 +55,9 @@ def main() -> None:
             continue
         cols += paper_columns(variant)
         table = [quantities(c, names) for c in cols]
-        rows = [[q] + [t[j][1] for t in table] for j, (q, _) in enumerate(table[0])]
+        order = list(dict.fromkeys(q for t in table for q, _ in t))  # every column's rows
+        by_name = [dict(t) for t in table]
+        rows = [[q] + [t.get(q) for t in by_name] for q in order]
         text += f"## {TITLES[variant]}\n\n"
         text += markdown(["quantity"] + [c["label"] for c in cols], rows, args.digits) + "\n"
         csv_rows += [[variant, c["label"], q, v] for c, t in zip(cols, table) for q, v in t]

@@ -251,8 +251,6 @@ def test_study_skips_finished_runs_and_refuses_another_job(made, tmp_path):
 
 def test_islands_run_gives_one_line_per_island(tmp_path):
     job = REPO / "jobs" / "islands-ring.toml"
-    if not job.exists():
-        pytest.skip("no island job")
     out = tmp_path / "isl.h5"
     cmd = [sys.executable, "-m", "distga", "run", str(job), "--out", str(out), "--quiet"]
     cmd += ["--set", "ga.population=10", "--set", "ga.max_generations=3"]
@@ -340,3 +338,61 @@ def test_migrations_script_equals_the_log(tmp_path):
     for row, m in zip(rows, mig):
         assert int(row["generation"]) == m["generation"] and int(row["source"]) == m["source"]
         assert int(row["target"]) == m["target"] and float(row["objective"]) == m["objective"]
+
+
+def _run(out, *args, job=ACTIVE):
+    cmd = [sys.executable, "-m", "distga", "run", str(job), "--out", str(out), "--quiet", *args]
+    subprocess.run(cmd, check=True, timeout=120, capture_output=True, cwd=REPO)
+    return out
+
+
+def test_scripts_tell_apart_or_skip_runs_they_cannot_compare(made, tmp_path):
+    import h5py
+
+    runs, _ = made
+    active = runs / "study" / "paper-active-seed1.h5"
+    analytic = _run(tmp_path / "analytic.h5", *TINY, "--set", 'problem.kind="analytic"')
+    passive = _run(tmp_path / "pa.h5", *TINY, "--set", 'problem.variant="passive"')
+    other = tmp_path / "other" / "study"
+    other.mkdir(parents=True)
+    twin = _run(other / "paper-active-seed1.h5", *TINY, "--set", "ga.population=22")
+    empty = tmp_path / "empty.h5"  # as a run killed before its first generation reads
+    empty.write_bytes(active.read_bytes())
+    with h5py.File(empty, "r+") as f:
+        f.attrs["generations"], f.attrs["status"] = 0, "running"
+
+    # tables: the analytic run is skipped, the paper's rows stay in line, the twins differ
+    t = script("tables", active, twin, analytic, empty, "--out", tmp_path / "t")
+    assert "skipped" in t.stderr and "analytic" in t.stderr and "no committed" in t.stderr
+    rows = table(tmp_path / "t" / "tables.csv")
+    paper_f = [r for r in rows if r["column"] == "paper run 1" and r["quantity"] == "f [m/s^2]"]
+    assert [float(r["value"]) for r in paper_f] == [0.385]
+    assert (
+        len(
+            {r["column"] for r in rows if r["table"] == "active"}
+            - {f"paper run {i}" for i in range(1, 6)}
+        )
+        == 2
+    )  # the two paper-active-seed1 files, labelled apart
+
+    # study summary: one job name, two variants and two populations: three groups
+    script("study_summary", active, passive, twin, "--out", tmp_path / "s")
+    heads = [ln for ln in (tmp_path / "s" / "study.md").read_text().splitlines() if ln[:3] == "## "]
+    assert len(heads) == 3 and sum("(passive)" in h for h in heads) == 1
+
+    # the same run twice is one row of the cache table
+    c = script("cache_effect", active, active, "--out", tmp_path / "c")
+    assert "skipped" in c.stderr
+    assert len([r for r in table(tmp_path / "c" / "cache_effect.csv") if "seed" in r["group"]]) == 1
+
+    # nothing to read, or the wrong kind of run: one line, non-zero
+    for name, args, message in (
+        ("tables", [empty], "no run with a committed generation"),
+        ("migrations", [active], "not an island run"),
+        ("scaling", [active, analytic, "--msg-seconds", "1e-5"], "another problem"),
+        ("scaling", [tmp_path / "missing.h5", "--msg-seconds", "1e-5"], "no such file"),
+        ("convergence", [active], "exists and is not a folder"),
+    ):
+        out = tmp_path / "t" / "tables.md" if name == "convergence" else tmp_path / "x"
+        p = script(name, *args, "--out", out, check=False)
+        assert p.returncode != 0 and message in p.stderr and "Traceback" not in p.stderr, p.stderr

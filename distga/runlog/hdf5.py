@@ -486,6 +486,8 @@ def _open_read(path) -> h5py.File:
     p = Path(path)
     if not p.exists():
         raise RunLogError(f"{p}: no such file")
+    if p.is_dir():
+        raise RunLogError(f"{p}: is a folder, not a run log")
     if not h5py.is_hdf5(p):
         raise RunLogError(f"{p}: not an HDF5 file (or truncated)")
     try:  # a plain open checks the file's end; a SWMR open would not (and may hang)
