@@ -398,7 +398,16 @@ class WriterProcess:
             return
         try:
             self._call("close", reply=True)
-            self._answers()
+            # every answer, the close's too, even after an error: when this returns or
+            # raises, the file is closed (a reader right after sees the final status)
+            error = None
+            while self._waiting and not self._closed:  # _dead() sets _closed
+                try:
+                    self._answers(keep=self._waiting - 1)
+                except RunLogError as e:
+                    error = error or e
+            if error is not None:
+                raise error
         finally:
             self._closed = True
             os.close(self._out)
