@@ -267,7 +267,7 @@ def test_islands_run_gives_one_line_per_island(tmp_path):
 
 def test_study_resumes_an_interrupted_run(tmp_path):
     out = tmp_path / "paper-active-seed1.h5"
-    sets = ["--set", "ga.max_generations=10", "--set", "problem.repeat=20"]  # ~0.1 s a generation
+    sets = ["--set", "ga.max_generations=30", "--set", "problem.repeat=20"]  # ~0.1 s a generation
     cmd = [sys.executable, "-m", "distga", "run", str(ACTIVE), "--out", str(out), "--seed", "1"]
     p = subprocess.Popen(cmd + sets + ["--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
@@ -281,14 +281,13 @@ def test_study_resumes_an_interrupted_run(tmp_path):
         time.sleep(0.01)
     p.send_signal(signal.SIGTERM)
     p.communicate(timeout=60)
-    with RunReader(out) as r:
-        if r.status != "interrupted":
-            pytest.skip(f"the run ended ({r.status}) before the signal")
+    with RunReader(out) as r:  # signalled after generation 1 of 30 (about 3 s)
+        assert r.status == "interrupted", r.status
         done = r.generations
     resumed = script("study", "--jobs", ACTIVE, "--seeds", 1, "--out-dir", tmp_path, *sets)
     assert ": resume" in resumed.stdout
     with RunReader(out) as r:
-        assert r.status == "max_generations" and r.generations == 10 > done
+        assert r.status == "max_generations" and r.generations == 30 > done
 
 
 def test_migrations_script_equals_the_log(tmp_path):
