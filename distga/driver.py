@@ -271,10 +271,11 @@ class Runner:
             status, reason = "failed", f"{type(exc).__name__}: {exc}"[:500]
             raise
         finally:
-            try:
-                writer.set_status(status, reason)
-            finally:
-                writer.close()
+            if not writer.closed:  # a writer that died has raised why; nothing to tell it
+                try:
+                    writer.set_status(status, reason)
+                finally:
+                    writer.close()
         seconds = time.perf_counter() - t_run
         result = self._result(status, reason, gen.generation if gen else 0, seconds)
         if not self.quiet:

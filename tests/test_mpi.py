@@ -140,6 +140,20 @@ def test_exception_on_a_worker_ends_the_job(tmp_path):
         assert "rank 1" in f.attrs["stop_reason"]
 
 
+def test_exception_on_the_master_ends_the_job(tmp_path):
+    out = tmp_path / "m.h5"
+    t0 = time.monotonic()
+    env = {"DISTGA_TEST_FAULT": "0:3"}
+    r = run(["run", JOB, "--out", str(out)] + SMALL, n=2, timeout=60, env=env)
+    assert time.monotonic() - t0 < 30
+    assert r.returncode == 1
+    assert "injected test fault on rank 0 in batch 3" in r.stderr and "Traceback" in r.stderr
+    wait_for_writer(out)
+    with h5py.File(out, "r", swmr=True) as f:
+        assert f.attrs["status"] == "failed" and f.attrs["generations"] == 3
+        assert "rank 0" in f.attrs["stop_reason"]
+
+
 def test_unwritable_out_path_fails_fast_on_every_rank(tmp_path):
     t0 = time.monotonic()
     r = run(["run", JOB, "--out", str(tmp_path / "missing" / "x.h5")] + SMALL, n=2, timeout=60)

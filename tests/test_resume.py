@@ -243,3 +243,20 @@ def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(tmp_path, m
     assert main(["resume", str(out), "--quiet"]) == 0
     with RunReader(out) as r:
         assert r.status in ("converged", "max_generations")
+
+
+def test_a_killed_writer_ends_the_run_with_its_message_and_the_log_resumes(tmp_path, reference):
+    out = tmp_path / "w.h5"
+    p = _spawn(["run", JOB, "--out", str(out), *SLOW])
+    _wait_generations(out, 3, p)
+    with RunReader(out) as r:
+        writer_pid = int(r.attrs["writer"].rpartition(":")[2])
+    os.kill(writer_pid, signal.SIGKILL)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 1
+    last = err.strip().splitlines()[-1]  # the real cause, not a follow-up error
+    assert "writer process" in last and "ended unexpectedly" in last, err
+    with RunReader(out) as r:
+        assert r.status == "running" and r.generations >= 3  # nobody left to mark it
+    assert main(["resume", str(out), "--quiet"]) == 0
+    _same_as_reference(out, reference)

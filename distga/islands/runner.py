@@ -279,10 +279,11 @@ class IslandRunner:
             status, reason = "failed", f"{type(exc).__name__}: {exc}"[:500]
             raise
         finally:
-            try:
-                writer.set_status(status, reason)
-            finally:
-                writer.close()
+            if not writer.closed:  # a writer that died has raised why; nothing to tell it
+                try:
+                    writer.set_status(status, reason)
+                finally:
+                    writer.close()
         seconds = time.perf_counter() - t_run
         analyses = sum(c.total_new for c in self.cached)
         if not self.quiet:

@@ -55,7 +55,9 @@ def _fault_hook():
 
     ``DISTGA_TEST_FAULT=RANK:BATCH`` makes that worker raise before its first
     analysis in the master's BATCH-th batch or later (batch 0 is the first
-    generation's); ``DISTGA_TEST_KILL=RANK:BATCH`` makes it SIGKILL itself instead.
+    generation's), and rank 0 raise as its evaluator takes that batch (a failure of
+    the master, outside any worker); ``DISTGA_TEST_KILL=RANK:BATCH`` makes it SIGKILL
+    itself instead.
     Batches, unlike a worker's tasks, do not depend on the hand-out's timing.
     """
     from mpi4py import MPI
@@ -140,6 +142,15 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
             evaluator = MasterWorkerEvaluator(
                 problem, comm, *setup["parallel"][:2], min_parallel_seconds=setup["parallel"][2]
             )
+            fault = _fault_hook()
+            if fault is not None:  # the test hook on rank 0: the master's own failure
+                analyse = evaluator.analyse
+
+                def faulty(designs, analyse=analyse, ev=evaluator):
+                    fault(ev.batches)
+                    return analyse(designs)
+
+                evaluator.analyse = faulty
         code = run_job(job, out, resume, args, evaluator)
     except BaseException:
         traceback.print_exc()

@@ -246,6 +246,11 @@ class WriterProcess:
         self._closed = False
         self.path = None
 
+    @property
+    def closed(self) -> bool:
+        """Closed, or its process found dead (its last committed generation is kept)."""
+        return self._closed
+
     # -- the channel --------------------------------------------------------
     def _queue_head(self, head: bytes, *body, size: int) -> None:
         """Queue a record: ``head`` (its code and length first) and the buffers ``body``
