@@ -16,6 +16,7 @@ from common import (
     parser,
     pyplot,
     save_figure,
+    setup_labels,
     skip,
     write_csv,
     write_text,
@@ -24,30 +25,23 @@ from common import (
 SCOPES = ("none", "generation", "run")
 
 
-def group_key(run) -> str:
-    values = {s: v for s, v in run.job.values.items() if s != "cache"}
-    return repr(sorted(values.items()))
-
-
 def main() -> None:
     args = parser(__doc__).parse_args()
     groups: dict[str, dict] = {}
     for run in load_runs(args.runs):
-        scopes = groups.setdefault(group_key(run), {})
+        scopes = groups.setdefault(run.job_key("cache"), {})
         if run.scope in scopes:  # one row a scope: a repeat of a run adds nothing
             skip(run, f"the same job, seed and scope as {scopes[run.scope].path}")
             continue
         scopes[run.scope] = run
     out = out_dir(args.out)
-    names = [
-        f"{next(iter(g.values())).name} seed {next(iter(g.values())).seed}" for g in groups.values()
-    ]
+    firsts = [next(iter(g.values())) for g in groups.values()]
+    names = setup_labels([f"{r.name} seed {r.seed}" for r in firsts])
     header = ["group", "scope", "generations", "analyses", "cache hits", "wall [s]"]
     header += ["analyses / none", "wall / none", "identical history"]
     rows = []
-    for i, scopes in enumerate(groups.values()):
+    for first, name, scopes in zip(firsts, names, groups.values()):
         ref = scopes.get("none")
-        first = next(iter(scopes.values()))
         same = all(
             np.array_equal(a["genomes"], b["genomes"])
             for r in scopes.values()
@@ -57,10 +51,7 @@ def main() -> None:
             r = scopes[s]
             hits = int(sum(int(p["cache_hits"].sum()) for p in r.pops))
             ratio = (r.analyses / ref.analyses, r.wall / ref.wall) if ref else (None, None)
-            group = names[i]
-            if names.count(group) > 1:  # the same name and seed, other overrides
-                group += f" (setup {names[: i + 1].count(group)})"
-            rows.append([group, s, r.generations, r.analyses, hits, r.wall, *ratio, same])
+            rows.append([name, s, r.generations, r.analyses, hits, r.wall, *ratio, same])
     for label, s in (("paper GA (no table)", "none"), ("paper GA (search table)", "generation")):
         g, n, cpu = TABLE3_STATS[label]
         g0, n0, cpu0 = TABLE3_STATS["paper GA (no table)"]

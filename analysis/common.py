@@ -103,12 +103,16 @@ class Run:
         p = self.job.values["problem"]
         return p["variant"] if p["kind"] == "suspension" else p["kind"]
 
+    def job_key(self, *without: str) -> str:
+        """The resolved job apart from the top-level keys or sections ``without``."""
+        values = {k: v for k, v in self.job.values.items() if k not in without}
+        return repr(sorted(values.items()))
+
     @property
     def setup(self) -> str:
         """The job apart from its seed (and the parallel layout, which changes no result):
         runs with the same setup are seeds of one study."""
-        values = {k: v for k, v in self.job.values.items() if k not in ("seed", "parallel")}
-        return repr(sorted(values.items()))
+        return self.job_key("seed", "parallel")
 
     @property
     def scope(self) -> str:
@@ -193,6 +197,15 @@ def load_runs(paths, skip_empty: bool = True) -> list[Run]:
     if not runs:
         sys.exit("error: no run with a committed generation among the files given")
     return runs
+
+
+def setup_labels(names: list[str]) -> list[str]:
+    """``names`` of groups, each one that several groups share numbered ``(setup k)``:
+    the same job name with other overrides."""
+    return [
+        f"{n} (setup {names[: i + 1].count(n)})" if names.count(n) > 1 else n
+        for i, n in enumerate(names)
+    ]
 
 
 def skip(run: Run, why: str) -> None:

@@ -24,6 +24,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from common import out_dir  # noqa: E402
 
 from distga.config import job_from_text  # noqa: E402
 from distga.perfmodel import (  # noqa: E402
@@ -111,9 +112,7 @@ def main(argv=None) -> int:
     ap.add_argument("--title", default="")
     args = ap.parse_args(argv)
     rows = load(args.runs)
-    if args.out.exists() and not args.out.is_dir():
-        sys.exit(f"error: --out {args.out}: exists and is not a folder")
-    args.out.mkdir(parents=True, exist_ok=True)
+    out_dir(args.out)
     ranks = np.array([r["ranks"] for r in rows])
     secs = np.array([r["seconds"] for r in rows])
     base = rows[0]

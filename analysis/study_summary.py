@@ -16,6 +16,7 @@ from common import (
     out_dir,
     paper_columns,
     parser,
+    setup_labels,
     skip,
     write_csv,
     write_text,
@@ -45,14 +46,12 @@ def main() -> None:
             groups.setdefault(run.setup, []).append(run)
     if not groups:
         raise SystemExit("error: no finished run of the paper's suspension problem")
-    names = [g[0].name for g in groups.values()]
+    names = setup_labels([g[0].name for g in groups.values()])
     out = out_dir(args.out)
     text, csv_rows = "", []
     for i, runs in enumerate(groups.values()):
         variant = runs[0].variant
-        name = runs[0].name
-        if names.count(name) > 1:  # one job name, other overrides: told apart by number
-            name += f" (setup {names[: i + 1].count(name)})"
+        name = names[i]
         paper = paper_columns(variant)
         if variant == "passive":
             paper = [c for c in paper if c["label"] == "paper GA (search table)"]

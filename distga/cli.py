@@ -16,7 +16,7 @@ import time
 import traceback
 from pathlib import Path
 
-from .config import JobError, job_from_text, load_job
+from .config import TOP_LEVEL, JobError, job_from_text, load_job
 from .driver import EXIT_INTERRUPTED, Runner, summary_lines
 from .runlog import RunLogError, RunReader, writer_state
 
@@ -40,7 +40,7 @@ def _seed(text: str) -> int:
         return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"{text!r} is not an integer; allowed: an integer in 0..{2**63 - 1}"
+            f"{text!r} is not an integer; allowed: {TOP_LEVEL['seed'].allowed}"
         ) from None
 
 
@@ -158,7 +158,7 @@ def prepare_run(args) -> tuple:
             check_warm_log(job, w)
         except RunLogError as e:
             raise UsageError(f"--warm-cache: {e}") from None
-        except (ValueError, JobError) as e:
+        except ValueError as e:  # a JobError too
             raise UsageError(str(e)) from None
     from .problems import make_problem
 

@@ -20,7 +20,7 @@ import tomllib
 from .cache import SCOPES
 from .ga import SELECTIONS, FitnessConfig, GAConfig
 from .problems.analytic import MAX_VARIABLES, MAX_WORK
-from .problems.suspension import MAX_REPEAT, MAX_STEPS, VARIANTS
+from .problems.suspension import MAX_REPEAT, VARIANTS, steps_of
 
 
 class JobError(ValueError):
@@ -243,18 +243,10 @@ def _cross_checks(v: dict) -> None:
             f"0..{ga['population'] - 1} (below ga.population)"
         )
     if prob["kind"] == "suspension":
-        ratio = prob["t_end"] / prob["dt"]
-        if not ratio <= MAX_STEPS + 0.5:
-            raise JobError(
-                f"problem.t_end / problem.dt: {ratio:.6g} steps is out of range; allowed: at "
-                f"most {MAX_STEPS} steps (t_end {prob['t_end']}, dt {prob['dt']})"
-            )
-        n = round(ratio)
-        if n < 1 or abs(n * prob["dt"] - prob["t_end"]) > 1e-9 * prob["t_end"]:
-            raise JobError(
-                f"problem.t_end: {prob['t_end']} is not a whole number of steps "
-                f"problem.dt = {prob['dt']}"
-            )
+        try:
+            steps_of(prob["t_end"], prob["dt"])
+        except ValueError as e:
+            raise JobError(f"problem.t_end / problem.dt: {e}") from None
         from .model.params import ACTIVE_NAMES, PASSIVE_NAMES
 
         names = ACTIVE_NAMES if prob["variant"] == "active" else PASSIVE_NAMES

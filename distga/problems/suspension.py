@@ -14,6 +14,22 @@ VARIANTS = ("active", "passive")
 MAX_STEPS = 10**6  # RK4 steps of a horizon (the paper: 2000)
 MAX_REPEAT = 10**6  # the cost knob: analyses of each design
 
+
+def steps_of(t_end: float, dt: float) -> int:
+    """The RK4 steps of a horizon ``t_end`` in steps ``dt`` (both > 0), or ``ValueError``:
+    at most ``MAX_STEPS`` of them (the road tables hold every step), a whole number."""
+    ratio = t_end / dt
+    if not ratio <= MAX_STEPS + 0.5:
+        raise ValueError(
+            f"{ratio:.6g} steps is out of range; allowed: at most {MAX_STEPS} steps "
+            f"(t_end {t_end}, dt {dt}; the road tables hold every step)"
+        )
+    n = round(ratio)
+    if n < 1 or abs(n * dt - t_end) > 1e-9 * t_end:
+        raise ValueError(f"t_end {t_end} is not a whole number of steps dt = {dt}")
+    return n
+
+
 CONSTRAINT_NAMES = (
     "g1_acc",
     "g2_front_tyre",
@@ -71,15 +87,7 @@ class SuspensionProblem:
             raise ValueError(f"dt must be a positive number of seconds; got {dt!r}")
         if not (isinstance(t_end, (int, float)) and math.isfinite(t_end) and t_end > 0):
             raise ValueError(f"t_end must be a positive number of seconds; got {t_end!r}")
-        ratio = t_end / dt
-        if not ratio <= MAX_STEPS + 0.5:
-            raise ValueError(
-                f"t_end / dt must be at most {MAX_STEPS} steps (the road tables hold every "
-                f"step); got {ratio:.6g} (t_end {t_end}, dt {dt})"
-            )
-        n_steps = round(ratio)
-        if n_steps < 1 or abs(n_steps * dt - t_end) > 1e-9 * t_end:
-            raise ValueError(f"t_end ({t_end}) must be a whole number of steps dt ({dt})")
+        n_steps = steps_of(t_end, dt)
         if not (isinstance(repeat, int) and 1 <= repeat <= MAX_REPEAT):
             raise ValueError(f"repeat must be an integer in 1..{MAX_REPEAT}; got {repeat!r}")
         self.variant = variant
