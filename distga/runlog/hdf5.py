@@ -95,7 +95,7 @@ _PCG64 = struct.Struct("<16s16sBI")
 def pack_rng_state(state: dict) -> bytes:
     """A ``bit_generator.state`` for the run log's ``rng_state``: PCG64 packed, any
     other generator as its JSON text (``rng_state_text`` turns both into the JSON)."""
-    if state.get("bit_generator") == "PCG64" and set(state) == _PCG64_KEYS:
+    if state.get("bit_generator") == "PCG64" and state.keys() == _PCG64_KEYS:
         s = state["state"]
         return PCG64_TAG + _PCG64.pack(
             s["state"].to_bytes(16, "little"),
@@ -440,12 +440,28 @@ class RunWriter:
         The first flush puts every row on disk before the marker that makes
         readers trust them; the second puts the marker on disk.
         """
+        self._mark(generations)
+        self.f.flush()
+
+    def _mark(self, generations: int) -> None:
+        """Flush the rows written so far, then set the marker (not yet flushed)."""
         self.f.flush()
         if self._marker is None:
             self._marker = h5py.h5a.open(self.f.id, b"generations")
         self._marker.write(np.array(generations, dtype=np.int64))
-        self.f.flush()
         self.generations = generations
+
+    def finish(self, generations: int | None, status: str, stop_reason: str = "") -> None:
+        """``commit(generations)`` (unless None), ``set_status`` and ``close`` in one pass:
+        the rows go to disk before the marker, as in ``commit``; the marker, the status
+        and the datasets cut to length then go with the close's own flush (one flush
+        fewer than the three calls)."""
+        try:
+            if generations is not None:
+                self._mark(generations)
+            self.set_status(status, stop_reason, flush=False)
+        finally:
+            self.close()
 
     def set_status(self, status: str, stop_reason: str = "", flush: bool = True) -> None:
         if status not in STATUSES:

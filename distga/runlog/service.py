@@ -34,6 +34,7 @@ writes are skipped.
 from __future__ import annotations
 
 import atexit
+import functools
 import os
 import pickle
 import select
@@ -90,6 +91,13 @@ _ROW_OPS = (
     "append_migration_rng",
     "append_migrations",
 )
+
+
+@functools.lru_cache(maxsize=16)
+def _timing_row(n_ranks: int) -> struct.Struct:
+    """A timing record's body: row and master overhead, then busy, comm and idle
+    seconds (float64) and designs (int64) of each rank."""
+    return struct.Struct(f"<{2 + 3 * n_ranks}d{n_ranks}q")
 
 
 def _widen(fd: int) -> None:
@@ -351,10 +359,16 @@ class WriterProcess:
 
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
         """Queue a timing row (``RankTiming``: busy, comm, idle, designs a rank)."""
-        t = np.concatenate(([row, master_overhead], timing.busy, timing.comm, timing.idle))
-        designs = np.ascontiguousarray(timing.designs, dtype=np.int64)
-        n = t.nbytes + designs.nbytes
-        self._queue_head(_RECORD.pack(TIMING, n), t, designs, size=n)
+        n_ranks = len(timing.busy)
+        body = _timing_row(n_ranks).pack(
+            row,
+            master_overhead,
+            *timing.busy.tolist(),
+            *timing.comm.tolist(),
+            *timing.idle.tolist(),
+            *timing.designs.tolist(),
+        )
+        self._queue_head(_RECORD.pack(TIMING, len(body)), body, size=len(body))
 
     def append_migration_rng(self, row: int, state: bytes) -> None:
         self._call("append_migration_rng", row, state)
@@ -485,11 +499,13 @@ def _serve(rfd: int, wfd: int) -> int:
             for i, (op, args, kwargs) in enumerate(ops):
                 if failed and (writer is None or op not in ("set_status", "close")):
                     continue
+                # a status right before the close: the last commit goes with both
+                closing = op == "set_status" and i + 1 < len(ops) and ops[i + 1][0] == "close"
                 try:
                     if op == "commit":
                         commit = args[0]
                         continue
-                    if commit is not None and op not in _ROW_OPS:
+                    if commit is not None and op not in _ROW_OPS and not closing:
                         w, commit = commit, None
                         writer.commit(w)
                     if op == "create":
@@ -500,9 +516,13 @@ def _serve(rfd: int, wfd: int) -> int:
                         attrs = {**attrs, "writer": writer_identity()}
                         writer = RunWriter.reopen(path, attrs=attrs, n_ranks=n_ranks)
                     elif op == "set_status":
-                        closing = i + 1 < len(ops) and ops[i + 1][0] == "close"
-                        writer.set_status(*args, flush=not closing)  # close flushes anyway
                         status = args[0]
+                        if closing:
+                            w, writer, last = writer, None, commit
+                            commit = None
+                            w.finish(last, *args)
+                        else:
+                            writer.set_status(*args)
                     elif op == "close":
                         if writer is not None:
                             w, writer = writer, None
