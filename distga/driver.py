@@ -304,14 +304,22 @@ class Runner:
         )
 
     def prefill_cache(self) -> None:
-        """Fill the cache from earlier runs' logs of the same problem (``--warm-cache``)."""
-        for path in self.warm_logs:
-            check_warm_log(self.job, path)
-            with RunReader(path) as r:
-                for isl in range(r.n_islands):
-                    d = r.population(isl)
-                    for i in range(r.generations):
-                        self.cache.add_generation(d["genomes"][i], _evaluation(d, i))
+        prefill([self.cache], self.job, self.warm_logs)
+
+
+def prefill(caches: list[FitnessCache], job: Job, paths) -> None:
+    """Fill each of ``caches`` (one object listed twice is filled once) from earlier
+    runs' logs of the same problem and encoding (``--warm-cache``): every design they
+    analysed, from every population."""
+    distinct = list({id(c): c for c in caches}.values())
+    for path in paths:
+        check_warm_log(job, path)
+        with RunReader(path) as r:
+            for isl in range(r.n_islands):
+                d = r.population(isl)
+                for i in range(r.generations):
+                    for cache in distinct:
+                        cache.add_generation(d["genomes"][i], _evaluation(d, i))
 
 
 def check_warm_log(job: Job, path) -> None:

@@ -219,3 +219,91 @@ def test_island_run_interrupted_and_resumed_is_the_uninterrupted_run(tmp_path):
                 assert np.array_equal(pa[k], pb[k]), (i, k)
         assert np.array_equal(a.migrations(), b.migrations())
         assert np.array_equal(a.best()["design"], b.best()["design"])
+
+
+def test_run_stop_reason():
+    from distga.islands.runner import run_stop_reason
+
+    # stop = "all": the cap decides when it ended any island; else the last island to stop
+    cap = [(23, "converged"), (20, "converged"), (25, "max_generations")]
+    assert run_stop_reason(cap, "all") == "max_generations"
+    assert run_stop_reason([(9, "converged"), (12, "target_reached")], "all") == "target_reached"
+    assert run_stop_reason([(12, "converged"), (12, "target_reached")], "all") == "converged"
+    # stop = "any": the first island (in island order) of the first generation
+    assert run_stop_reason([None, (7, "target_reached"), (7, "converged")], "any") == (
+        "target_reached"
+    )
+    assert run_stop_reason([None, None], "any") == "max_generations"
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_stop_all_ended_by_the_cap_says_max_generations(tmp_path, seed):
+    import json
+
+    out = tmp_path / "c.h5"
+    args = ["run", JOB, "--out", str(out), "--seed", str(seed), "--quiet"]
+    sets = {"ga.population": 20, "ga.max_generations": 25, "islands.count": 3}
+    sets |= {"islands.migration_interval": 100, "islands.migrants": 1, "islands.stop": "all"}
+    for k, v in sets.items():
+        args += ["--set", f"{k}={v}" if k != "islands.stop" else f'{k}="{v}"']
+    assert main(args) == 0
+    with h5py.File(out, "r") as f:
+        stops = json.loads(f.attrs["island_stops"])
+        capped = any(s[1] == "max_generations" for s in stops)
+        assert all(s is not None for s in stops)
+        assert (f.attrs["status"] == "max_generations") == capped
+        assert f.attrs["generations"] == max(s[0] for s in stops)
+
+
+def test_finished_island_run_marked_failed_resumes_without_a_generation_more(tmp_path):
+    """A run that ended (its last generation committed) but whose status says failed, as
+    when its output pipe broke at the last progress line, is only marked finished."""
+    ref = tmp_path / "ref.h5"
+    assert main(["run", JOB, "--out", str(ref), "--seed", "3", *QUICK]) == 0
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(ref.read_bytes())
+    with h5py.File(cut, "r+") as f:
+        status = f.attrs["status"]
+        f.attrs["status"] = "failed"
+    assert main(["resume", str(cut), "--quiet"]) == 0
+    with h5py.File(ref, "r") as a, h5py.File(cut, "r") as b:
+        assert b.attrs["status"] == status and b.attrs["generations"] == a.attrs["generations"]
+        for i in range(2):
+            for k in ("genomes", "objective"):
+                assert np.array_equal(a[f"populations/{i}/{k}"], b[f"populations/{i}/{k}"])
+
+
+def test_warm_cache_serves_an_island_run(tmp_path):
+    first, second = tmp_path / "w1.h5", tmp_path / "w2.h5"
+    assert main(["run", JOB, "--out", str(first), "--seed", "3", *QUICK]) == 0
+    args = ["run", JOB, "--out", str(second), "--seed", "3", *QUICK]
+    assert main([*args, "--warm-cache", str(first)]) == 0
+    with h5py.File(first, "r") as a, h5py.File(second, "r") as b:
+        # every logged design was known: only designs that a migrant displaced before the
+        # record (never logged) are analysed again, at most one a migrant
+        new = sum(b[f"populations/{i}/new_analyses"][()].sum() for i in range(2))
+        before = sum(a[f"populations/{i}/new_analyses"][()].sum() for i in range(2))
+        assert before > 100 and new <= len(a["migrations"])
+        for i in range(2):
+            assert np.array_equal(a[f"populations/{i}/genomes"], b[f"populations/{i}/genomes"])
+
+
+@pytest.mark.mpi
+def test_more_islands_than_ranks(tmp_path):
+    """Five islands on 1, 2 and 3 ranks: the same history (groups serve islands in turn)."""
+    hists = {}
+    for n in (None, 2, 3):
+        out = tmp_path / f"m{n}.h5"
+        r = run(
+            ["run", JOB, "--out", str(out), "--seed", "5", *QUICK, "--set", "islands.count=5"], n=n
+        )
+        assert r.returncode == 0, r.stderr
+        with h5py.File(out, "r") as f:
+            hists[n] = {k: f[f"populations/{i}/{k}"][()] for i in range(5) for k in ("genomes",)}
+            hists[n]["mig"] = f["migrations"][()]
+            designs = f["timing/rank_designs"][()].sum(axis=1)
+            new = sum(f[f"populations/{i}/new_analyses"][()] for i in range(5))
+            assert np.array_equal(designs, new)
+    for n in (2, 3):
+        for k, v in hists[None].items():
+            assert np.array_equal(hists[n][k], v), (n, k)

@@ -38,6 +38,7 @@ from ..driver import (
     _rng_json,
     _status_of,
     has_generations,
+    prefill,
     record_population,
     restore_population,
     summary_lines,
@@ -49,6 +50,27 @@ from ..ga import Encoding, Generation, assess, breed
 from ..problems import make_problem
 from ..runlog import RunReader, WriterProcess, repair
 from .migration import migrate, topology_edges
+
+
+def run_stop_reason(done: list, stop: str) -> str:
+    """Why an island run that stops now ends, from each island's ``(generation, reason)``
+    of meeting its own stop rule (None: not yet).
+
+    ``stop = "any"``: the reason of the first island to meet its rule (the first in
+    island order among those of that generation). ``stop = "all"``: "max_generations"
+    when the cap brought any island to its end, else the reason of the last island to
+    meet its rule.
+    """
+    met = [d for d in done if d]
+    if not met:
+        return "max_generations"
+    if stop == "all":
+        if any(reason == "max_generations" for _, reason in met):
+            return "max_generations"
+        last = max(g for g, _ in met)
+        return next(reason for g, reason in met if g == last)
+    first = min(g for g, _ in met)
+    return next(reason for g, reason in met if g == first)
 
 
 def island_streams(seed: int, count: int) -> tuple[list[np.random.Generator], np.random.Generator]:
@@ -70,8 +92,10 @@ class IslandRunner:
         overwrite: bool = False,
         stop_requested: Callable[[], bool] = lambda: False,
         print_fn: Callable[[str], None] = print,
+        warm_logs: list[str] | None = None,
     ) -> None:
         self.job = job
+        self.warm_logs = warm_logs or []
         self.isl = job.section("islands")
         self.k = self.isl["count"]
         self.problem = make_problem(job.problem_spec())
@@ -162,6 +186,17 @@ class IslandRunner:
     def run(self, resume: bool = False) -> RunResult:
         return with_writer(lambda writer: self._run(writer, resume))
 
+    def _stopping(self, done: list, g: int) -> bool:
+        """Whether the run stops after generation ``g``."""
+        met = any(done) if self.isl["stop"] == "any" else all(done)
+        return met or g >= self.config.max_generations
+
+    def _result(self, status: str, reason: str, g: int, seconds: float) -> RunResult:
+        analyses = sum(c.total_new for c in self.cached)
+        return RunResult(
+            status, reason, g, self.best or {}, analyses, seconds, self.out, self.problem.names
+        )
+
     def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rngs, mig_rng = island_streams(self.job.seed, self.k)
         compile_seconds = self.router.warm_up() + warm_up_loops(self)
@@ -175,18 +210,10 @@ class IslandRunner:
                 status = reader.status
                 gens, done = self._restore(reader, rngs, mig_rng)
                 g = reader.generations
+                stop_reason = reader.attrs.get("stop_reason", "")
             if status not in ("running", "interrupted", "failed"):
                 self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
-                return RunResult(
-                    status,
-                    reader.attrs.get("stop_reason", ""),
-                    g,
-                    self.best,
-                    sum(c.total_new for c in self.cached),
-                    0.0,
-                    self.out,
-                    self.problem.names,
-                )
+                return self._result(status, stop_reason, g, 0.0)
             repair(self.out)
             r = self.router
             attrs = {
@@ -195,7 +222,13 @@ class IslandRunner:
             }
             writer.reopen(self.out, attrs, r.n_ranks)
             writer.set_status("running")
+            if self._stopping(done, g):  # it had finished but was not marked so
+                reason = run_stop_reason(done, self.isl["stop"])
+                writer.set_status(_status_of(reason), reason)
+                writer.close()
+                return self._result(_status_of(reason), reason, g, 0.0)
         else:
+            prefill(self.caches, self.job, self.warm_logs)
             self._create_log(writer, compile_seconds)
         if not self.quiet:
             self.print(
@@ -223,9 +256,7 @@ class IslandRunner:
                 for i, x in enumerate(gens):
                     if done[i] is None and x.stop_reason is not None:
                         done[i] = (g, x.stop_reason)
-                stopping = (
-                    any(done) if self.isl["stop"] == "any" else all(done)
-                ) or g >= self.config.max_generations
+                stopping = self._stopping(done, g)
                 records = []
                 if not stopping and g % self.isl["migration_interval"] == 0:
                     edges = topology_edges(
@@ -266,10 +297,7 @@ class IslandRunner:
                         + (f"  migrants {len(records)}" if records else "")
                     )
                 if stopping:
-                    if g >= self.config.max_generations and not any(done):
-                        reason = "max_generations"
-                    else:
-                        reason = next(d[1] for d in done if d)
+                    reason = run_stop_reason(done, self.isl["stop"])
                     status = _status_of(reason)
                     break
                 if self.stop_requested():
@@ -284,13 +312,16 @@ class IslandRunner:
                     writer.set_status(status, reason)
                 finally:
                     writer.close()
-        seconds = time.perf_counter() - t_run
-        analyses = sum(c.total_new for c in self.cached)
+        result = self._result(status, reason, g, time.perf_counter() - t_run)
         if not self.quiet:
             for line in summary_lines(
-                self.problem.names, self.best or {}, status, reason, g, analyses, seconds
+                self.problem.names,
+                self.best or {},
+                status,
+                reason,
+                g,
+                result.analyses,
+                result.seconds,
             ):
                 self.print(line)
-        return RunResult(
-            status, reason, g, self.best or {}, analyses, seconds, self.out, self.problem.names
-        )
+        return result

@@ -1,11 +1,13 @@
 """Island groups over MPI: the world splits into one group of ranks per island.
 
-World rank 0 runs every island's GA (``IslandRunner``) and leads island 0's
+World rank 0 runs every island's GA (``IslandRunner``) and leads the first
 group; the first rank of every other group leads it. Island ``i``'s designs
-go from rank 0 to its leader, which spreads them over its group with the same
-``MasterWorkerEvaluator`` as a single-population run, and sends the results
-and its group's timings back. Ranks go to islands in contiguous blocks of
-near-equal size, so the result depends on the seed and the island count only.
+go from rank 0 to its group's leader, which spreads them over its group with the
+same ``MasterWorkerEvaluator`` as a single-population run, and sends the results
+and its group's timings back. Ranks go to groups in contiguous blocks of
+near-equal size; with fewer ranks than islands there is one group a rank, and
+islands go to groups in contiguous blocks too (a group analyses its islands in
+turn). The result depends on the seed and the island count only.
 """
 
 from __future__ import annotations
@@ -20,19 +22,19 @@ from .master_worker import MasterWorkerEvaluator, _poll, _unpack, raise_remote
 TAG_ITASK, TAG_ISTOP, TAG_IRESULT, TAG_IERROR = 21, 22, 23, 24
 
 
-def island_of(rank: int, size: int, count: int) -> int:
-    return rank * count // size
+def group_of(index: int, n: int, groups: int) -> int:
+    """The group of item ``index`` of ``n`` split into ``groups`` contiguous blocks."""
+    return index * groups // n
 
 
 def split_islands(world, count: int):
-    """(this rank's island, its group communicator, world ranks of every island)."""
+    """(this rank's group, its group communicator, world ranks of every island's group)."""
     size = world.Get_size()
-    if count > size:
-        raise ValueError(f"islands.count = {count} needs at least {count} MPI ranks; got {size}")
-    mine = island_of(world.Get_rank(), size, count)
+    groups = min(count, size)
+    mine = group_of(world.Get_rank(), size, groups)
     group = world.Split(color=mine, key=world.Get_rank())
-    ranks = [[r for r in range(size) if island_of(r, size, count) == i] for i in range(count)]
-    return mine, group, ranks
+    members = [[r for r in range(size) if group_of(r, size, groups) == j] for j in range(groups)]
+    return mine, group, [members[group_of(i, count, groups)] for i in range(count)]
 
 
 class MPIRouter:
@@ -57,8 +59,8 @@ class MPIRouter:
         )
         self.library = self.local.library
         self._width = 1 + problem.n_constraints + problem.n_peaks + 1
-        self._pending: dict[int, int] = {}
-        self._local_designs = None
+        self._pending: dict[int, int] = {}  # island -> its leader, in the order sent
+        self._local: list[tuple[int, np.ndarray]] = []  # the islands of rank 0's own group
         self._timing = RankTiming.zeros(self.n_ranks)
         self.stop_requested = None
 
@@ -66,10 +68,10 @@ class MPIRouter:
         return self.local.warm_up()
 
     def submit(self, island: int, designs: np.ndarray) -> None:
-        if island == 0:
-            self._local_designs = designs
-            return
         leader = self.island_ranks[island][0]
+        if leader == 0:
+            self._local.append((island, designs))
+            return
         msg = np.empty(1 + designs.size)
         msg[0] = len(designs)
         msg[1:] = designs.ravel()
@@ -78,12 +80,12 @@ class MPIRouter:
 
     def collect(self) -> dict[int, Evaluation]:
         out = {}
-        if self._local_designs is not None:
-            out[0] = self.local.analyse(self._local_designs)
-            self._local_designs = None
+        for island, designs in self._local:
+            out[island] = self.local.analyse(designs)
             t = self.local.take_timing()
-            for j, r in enumerate(self.island_ranks[0]):
+            for j, r in enumerate(self.island_ranks[island]):
                 self._add(r, t, j)
+        self._local = []
         status = MPI.Status()
         for island, leader in self._pending.items():
             _poll(self.world, leader, MPI.ANY_TAG, status)
@@ -117,8 +119,8 @@ class MPIRouter:
 
     def close(self, exit_code: int = 0) -> None:
         self.local.close(exit_code)
-        for ranks in self.island_ranks[1:]:
-            self.world.Send(np.array([float(exit_code)]), dest=ranks[0], tag=TAG_ISTOP)
+        for leader in sorted({ranks[0] for ranks in self.island_ranks} - {0}):
+            self.world.Send(np.array([float(exit_code)]), dest=leader, tag=TAG_ISTOP)
 
 
 def lead_island(

@@ -108,11 +108,6 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
     try:
         job, out, resume = prepare_run(args)
         count = job.section("islands")["count"]
-        if count > comm.Get_size():
-            raise usage_error(
-                f"islands.count = {count} needs at least {count} MPI ranks; "
-                f"this job has {comm.Get_size()}"
-            )
         par = job.section("parallel")
         setup = {
             "ok": True,
