@@ -9,8 +9,9 @@ compute; an interrupted run exits with 75 (resumable); a failure with 1.
 from __future__ import annotations
 
 import argparse
+import functools
+import math
 import os
-import signal
 import sys
 import time
 import traceback
@@ -19,6 +20,7 @@ from pathlib import Path
 from .config import TOP_LEVEL, JobError, job_from_text, load_job
 from .driver import EXIT_INTERRUPTED, Runner, summary_lines
 from .runlog import RunLogError, RunReader, writer_state
+from .stopflag import StopFlag, launcher_rank
 
 EXIT_USAGE = 2
 WRITER_WAIT_SECONDS = 10.0  # how long a resume waits for a dying writer to close the log
@@ -44,6 +46,26 @@ def _seed(text: str) -> int:
         ) from None
 
 
+def _batch(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 1 << 20:
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: an integer in 1..{1 << 20}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 < value <= 3600:
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: seconds in (0, 3600]")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="distga", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -59,7 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
         dest="overrides",
         help="override a job value (repeatable)",
     )
-    r.add_argument("--quiet", action="store_true", help="no per-generation lines")
+    r.add_argument(
+        "--quiet",
+        action="store_true",
+        help="print nothing: no header, per-generation lines or summary (errors still go "
+        "to standard error; `distga info` gives the summary)",
+    )
     g = r.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue the run in --out")
     g.add_argument("--overwrite", action="store_true", help="replace an existing --out")
@@ -72,12 +99,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rs = sub.add_parser("resume", help="continue a run from its log")
     rs.add_argument("run", help="run log (HDF5)")
-    rs.add_argument("--quiet", action="store_true")
+    rs.add_argument("--quiet", action="store_true", help="print nothing (as for run)")
     i = sub.add_parser("info", help="summarise a run log (finished, running or killed)")
     i.add_argument("run", nargs="+", help="run log(s)")
     b = sub.add_parser("bench", help="kernel benchmark: analyses per second per core")
-    b.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
-    b.add_argument("--seconds", type=float, default=1.0, help="minimum seconds per figure")
+    b.add_argument(
+        "--batches",
+        type=_batch,
+        nargs="+",
+        default=[1, 64, 1024],
+        metavar="N",
+        help="batch sizes (designs a kernel call) to time (default: 1 64 1024)",
+    )
+    b.add_argument(
+        "--seconds", type=_seconds, default=1.0, help="minimum seconds per figure (default 1)"
+    )
     return p
 
 
@@ -170,46 +206,6 @@ def prepare_run(args) -> tuple:
     return job, out, False
 
 
-class StopFlag:
-    """Set by SIGTERM, SIGUSR1 or SIGINT; a second signal ends the process at once."""
-
-    #: a repeat within this many seconds is the same request (a scheduler and an
-    #: MPI launcher often both deliver the time-limit signal)
-    DEBOUNCE_SECONDS = 1.0
-
-    def __init__(self) -> None:
-        self.count = 0
-        self.first = 0.0
-
-    def __call__(self) -> bool:
-        return self.count > 0
-
-    def handler(self, signum, frame) -> None:
-        now = time.monotonic()
-        if self.count and now - self.first < self.DEBOUNCE_SECONDS:
-            return
-        self.count += 1
-        if self.count > 1:
-            os._exit(128 + signum)
-        self.first = now
-        print(
-            f"distga: signal {signal.Signals(signum).name}: stopping after this generation",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    SIGNALS = (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT)
-
-    def install(self) -> dict:
-        """Install the handlers; returns the previous ones (for ``restore``)."""
-        return {s: signal.signal(s, self.handler) for s in self.SIGNALS}
-
-    @staticmethod
-    def restore(previous: dict) -> None:
-        for s, h in previous.items():
-            signal.signal(s, h)
-
-
 def cmd_info(args) -> int:
     code = 0
     for path in args.run:
@@ -251,14 +247,6 @@ def cmd_info(args) -> int:
     return code
 
 
-def _launcher_rank() -> int:
-    """This process's rank as the MPI launcher set it (0 when not launched by one)."""
-    for var in ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK"):
-        if var in os.environ:
-            return int(os.environ[var])
-    return 0
-
-
 def _wait_for_writer(path: Path, doing: str = "resumed", label: str = "--out") -> None:
     """Wait for a writer process still closing ``path``; refuse one that keeps writing
     (a run in progress cannot be ``doing``: resumed, or overwritten)."""
@@ -277,15 +265,31 @@ def _wait_for_writer(path: Path, doing: str = "resumed", label: str = "--out") -
         time.sleep(0.05)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _silence_stdout() -> None:
+    """Send what is still printed to the null device (standard output was closed)."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def say(line: str) -> None:
+    """Print a progress or summary line. Output piped into `head` and closed ends the
+    printing, not the run: the run goes on quietly to its end and its log."""
     try:
-        return _main(argv)
+        print(line, flush=True)
+    except BrokenPipeError:
+        _silence_stdout()
+
+
+def main(argv: list[str] | None = None, stop: StopFlag | None = None) -> int:
+    """The ``distga`` command. ``stop``: a flag whose handlers are installed already
+    (``distga.entry``), for ``run`` and ``resume``."""
+    try:
+        return _main(argv, stop)
     except BrokenPipeError:  # output piped into `head` and the like
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        _silence_stdout()
         return 0
 
 
-def _main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str] | None = None, stop: StopFlag | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -293,11 +297,11 @@ def _main(argv: list[str] | None = None) -> int:
         # under mpiexec every rank parses: rank 0 says so and exits 2; the others exit 0
         # (before MPI starts), as Open MPI's launcher kills the rest of a job, rank 0's
         # message unwritten, when a rank ends with an error first
-        if _launcher_rank() != 0:
+        if launcher_rank() != 0:
             return 0
         print(f"distga: error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    if args.command in ("info", "bench") and _launcher_rank() != 0:
+    if args.command in ("info", "bench") and launcher_rank() != 0:
         return 0  # under mpiexec, one copy is enough
     if args.command == "info":
         return cmd_info(args)
@@ -305,11 +309,30 @@ def _main(argv: list[str] | None = None) -> int:
         from .bench import run_bench
 
         return run_bench(args.batches, args.seconds)
+    # from here on (from the process start, through ``distga.entry``) a signal stops the
+    # run cleanly, even one that comes while the job is checked and the kernels load:
+    # the run then stops after its first generation
+    previous = None
+    if stop is None:
+        stop = StopFlag()
+        previous = stop.install()
+    try:
+        return _run_command(args, stop)
+    finally:
+        if previous is not None:
+            StopFlag.restore(previous)
+
+
+def _run_command(args, stop: StopFlag) -> int:
+    """``run`` or ``resume``: on one process, or as this rank of an MPI job."""
     from . import parallel
 
     comm = parallel.world()
+    stop.install()  # again: starting MPI may have set handlers of its own
     if comm is not None and comm.Get_size() > 1:
-        return parallel.main_mpi(comm, args, prepare_run, run_job, UsageError)
+        return parallel.main_mpi(
+            comm, args, prepare_run, functools.partial(run_job, stop=stop), UsageError
+        )
     try:
         job, out, resume = prepare_run(args)
     except (UsageError, JobError) as e:
@@ -323,27 +346,30 @@ def _main(argv: list[str] | None = None) -> int:
     count = job.section("islands")["count"]
     if count > 1:
         evaluator = LocalRouter(evaluator, count)
-    return run_job(job, out, resume, args, evaluator)
+    return run_job(job, out, resume, args, evaluator, stop)
 
 
-def run_job(job, out: Path, resume: bool, args, evaluator) -> int:
-    """Run on this process (rank 0); returns the exit code."""
-    stop = StopFlag()
-    previous = stop.install()
+def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag | None = None) -> int:
+    """Run on this process (rank 0); returns the exit code. ``stop``: the installed
+    signal flag (one is installed here, for the run, when none is given)."""
+    previous = None
+    if stop is None:
+        stop = StopFlag()
+        previous = stop.install()
     evaluator.stop_requested = stop
     common = dict(
         quiet=args.quiet,
         overwrite=getattr(args, "overwrite", False),
         stop_requested=stop,
-        print_fn=lambda s: print(s, flush=True),
+        print_fn=say,
     )
-    islands = job.section("islands")["count"] > 1
-    if islands:
+    common["warm_logs"] = getattr(args, "warm_cache", [])
+    if job.section("islands")["count"] > 1:
         from .islands import IslandRunner
 
         runner = IslandRunner(job, evaluator, out, **common)
     else:
-        runner = Runner(job, evaluator, out, warm_logs=getattr(args, "warm_cache", []), **common)
+        runner = Runner(job, evaluator, out, **common)
     try:
         result = runner.run(resume=resume)
     except KeyboardInterrupt:
@@ -353,5 +379,6 @@ def run_job(job, out: Path, resume: bool, args, evaluator) -> int:
         traceback.print_exc()
         return 1
     finally:
-        StopFlag.restore(previous)
+        if previous is not None:
+            StopFlag.restore(previous)
     return EXIT_INTERRUPTED if result.status == "interrupted" else 0

@@ -235,8 +235,22 @@ def validate(raw: dict) -> Job:
     return Job(values)
 
 
+# the [problem] keys that only one kind of problem reads
+KIND_KEYS = {
+    "suspension": ("variant", "dt", "t_end", "repeat", "bounds"),
+    "analytic": ("n_var", "work"),
+}
+
+
 def _cross_checks(v: dict) -> None:
     ga, prob, isl = v["ga"], v["problem"], v["islands"]
+    for kind, keys in KIND_KEYS.items():
+        for k in keys:
+            if prob["kind"] != kind and prob[k] != SCHEMA["problem"][k].default:
+                raise JobError(
+                    f"problem.{k}: only the {kind} problem reads it (this job's "
+                    f"problem.kind is {prob['kind']!r}); remove it or set kind = {kind!r}"
+                )
     if ga["elitism"] >= ga["population"]:
         raise JobError(
             f"ga.elitism: {ga['elitism']} is out of range; allowed: an integer in "
@@ -256,8 +270,6 @@ def _cross_checks(v: dict) -> None:
                     f"problem.bounds.{name}: unknown variable for the "
                     f"{prob['variant']} variant; allowed: {', '.join(names)}"
                 )
-    elif prob["bounds"]:
-        raise JobError("problem.bounds: only the suspension problem takes bounds")
     if isl["migrants"] > ga["population"]:
         raise JobError(
             f"islands.migrants: {isl['migrants']} is out of range; allowed: "

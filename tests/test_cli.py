@@ -252,6 +252,10 @@ def test_bad_input_catalogue_two_ranks(tmp_path):
         ("[islands]\ntopology = 'star'", "islands.topology"),
         ("seed = -1", "seed"),
         ("surprise = 1", "unknown key 'surprise'"),
+        ("[problem]\nn_var = 3", "problem.n_var: only the analytic problem"),
+        ("[problem]\nkind = 'analytic'\nrepeat = 4", "problem.repeat: only the suspension"),
+        ("[problem]\nkind = 'analytic'\nvariant = 'passive'", "problem.variant"),
+        ("[problem]\nwork = 10", "problem.work: only the analytic problem"),
     ],
 )
 def test_job_validation_names_the_key(text, match):
@@ -292,3 +296,63 @@ def test_a_truncated_run_log_is_an_error_not_a_hang(tmp_path, capsys, fraction):
     assert main(["info", str(cut)]) == 2
     err = capsys.readouterr().err
     assert "truncated" in err and err.count("\n") == 1
+
+
+def test_output_piped_into_head_ends_the_printing_not_the_run(tmp_path):
+    """``distga run ... | head -2``: the run goes on, quietly, to its end and its log."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "p.h5"
+    cmd = [sys.executable, "-m", "distga", "run", ACTIVE, "--out", str(out), "--seed", "2"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO)
+    first = [p.stdout.readline() for _ in range(2)]
+    p.stdout.close()  # what `head` does after its lines
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 0, err
+    assert first[1].startswith(b"gen    1") and "Traceback" not in err
+    with RunReader(out) as r:
+        assert r.status == "converged" and r.generations > 20
+
+
+def test_a_signal_while_the_program_starts_stops_the_run_after_generation_1(tmp_path):
+    """The handlers go in before the heavy imports: SIGUSR1 sent as soon as the process
+    catches it (before its log exists, while numpy, numba and the kernels load) stops
+    the run cleanly after its first generation, exit 75, resumable."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "s.h5"
+    cmd = [sys.executable, "-m", "distga", "run", ACTIVE, "--out", str(out), "--quiet"]
+    p = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    mask = 1 << (signal.SIGUSR1 - 1)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        with open(f"/proc/{p.pid}/status") as fh:
+            caught = next(ln for ln in fh if ln.startswith("SigCgt:"))
+        if int(caught.split()[1], 16) & mask:
+            break
+        time.sleep(0.001)
+    assert not out.exists()
+    p.send_signal(signal.SIGUSR1)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 75, err
+    assert "stopping after this generation" in err
+    with RunReader(out) as r:
+        assert r.status == "interrupted" and r.generations == 1
+    assert main(["resume", str(out), "--quiet"]) == 0
+
+
+def test_a_serial_run_does_not_start_mpi():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, distga.cli, distga.parallel as p; "
+        "assert p.world() is None; print('mpi4py.MPI' in sys.modules)"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "DISTGA_MPI"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert r.stdout.strip() == "False", r.stderr

@@ -8,11 +8,17 @@ never initialises MPI. ``MasterWorkerEvaluator`` is the evaluator of rank 0;
 
 from __future__ import annotations
 
-import os
-
 from .launch import main_mpi, world
-from .master_worker import MasterWorkerEvaluator, RemoteError, serve
 
 __all__ = ["MasterWorkerEvaluator", "RemoteError", "main_mpi", "serve", "world"]
 
-_ = os
+_LAZY = ("MasterWorkerEvaluator", "RemoteError", "serve")
+
+
+def __getattr__(name: str):
+    # importing mpi4py.MPI initialises MPI: only the names that need it import it
+    if name in _LAZY:
+        from . import master_worker
+
+        return getattr(master_worker, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
