@@ -236,12 +236,34 @@ def parser(doc: str, runs: bool = True) -> argparse.ArgumentParser:
     return p
 
 
-def out_dir(path: Path) -> Path:
+def out_dir(path: Path, label: str = "--out") -> Path:
     """The output folder, made if missing; a file of that name is an error."""
     if path.exists() and not path.is_dir():
-        sys.exit(f"error: --out {path}: exists and is not a folder")
+        sys.exit(f"error: {label} {path}: exists and is not a folder")
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def mpiexec() -> list[str]:
+    """This environment's ``mpiexec``: the one beside this Python (the MPI wheel's), else
+    the one on PATH (a cluster's), with the flags Open MPI needs to run here."""
+    import shutil
+    import subprocess
+
+    beside = Path(sys.executable).parent / "mpiexec"
+    exe = str(beside) if beside.exists() else shutil.which("mpiexec")
+    if exe is None:
+        sys.exit("error: no mpiexec beside this Python or on PATH (needed for --ranks > 1)")
+    v = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=60)
+    extra = ["--allow-run-as-root", "--oversubscribe"] if "Open MPI" in v.stdout + v.stderr else []
+    return [exe, *extra]
+
+
+def distga_command(ranks: int = 1) -> list[str]:
+    """The command that runs ``distga`` with this Python, under ``mpiexec -n ranks``
+    when ``ranks > 1``."""
+    cmd = [sys.executable, "-m", "distga"]
+    return cmd if ranks <= 1 else [*mpiexec(), "-n", str(ranks), *cmd]
 
 
 def positive_int(text: str) -> int:

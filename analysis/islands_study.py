@@ -12,35 +12,33 @@ from __future__ import annotations
 
 import argparse
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
+from common import distga_command, out_dir, positive_int
 
 from distga.runlog import RunReader
 
-BIN = Path(sys.executable).parent
 JOB = Path(__file__).resolve().parents[1] / "jobs" / "islands-ring.toml"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--population", type=int, default=100, help="total over the islands")
-    ap.add_argument("--generations", type=int, default=40)
-    ap.add_argument("--islands", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--seeds", type=positive_int, default=10)
+    ap.add_argument("--population", type=positive_int, default=100, help="total over the islands")
+    ap.add_argument("--generations", type=positive_int, default=40)
+    ap.add_argument("--islands", type=positive_int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--out-dir", type=Path, required=True)
-    ap.add_argument("--ranks", type=int, default=1)
+    ap.add_argument("--ranks", type=positive_int, default=1, help="MPI ranks per run")
     args = ap.parse_args(argv)
-    if args.seeds < 1:
-        ap.error("--seeds: allowed: an integer >= 1")
     for k in args.islands:
-        if k < 1 or args.population % k:
+        if args.population % k:
             ap.error(
                 f"--islands {k}: the total --population {args.population} must split evenly "
                 "into that many islands (the same total size for every layout)"
             )
-    args.out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir(args.out_dir, "--out-dir")
+    launch = distga_command(args.ranks)
     lines = [
         "| layout | best f median | best f best | best f worst | feasible | analyses |",
         "| --- | --- | --- | --- | --- | --- |",
@@ -50,7 +48,7 @@ def main(argv=None) -> int:
         for seed in range(1, args.seeds + 1):
             out = args.out_dir / f"islands{k}-seed{seed}.h5"
             cmd = [
-                str(BIN / "distga"),
+                *launch,
                 "run",
                 str(JOB),
                 "--out",
@@ -70,8 +68,6 @@ def main(argv=None) -> int:
                 "--set",
                 "cache.scope=none",
             ]
-            if args.ranks > 1:
-                cmd = [str(BIN / "mpiexec"), "-n", str(args.ranks)] + cmd
             if subprocess.run(cmd).returncode != 0:
                 return 1  # distga printed why
             with RunReader(out) as r:

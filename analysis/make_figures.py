@@ -38,7 +38,7 @@ def main() -> None:
     p.add_argument("--cache-seeds", type=positive_int, default=3, help="seeds of the cache set (3)")
     p.add_argument("--set", action="append", default=[], help="job override for every run")
     p.add_argument("--overwrite", action="store_true", help="run every run log again")
-    p.add_argument("--ranks", type=int, default=1, help="MPI ranks per run (default 1)")
+    p.add_argument("--ranks", type=positive_int, default=1, help="MPI ranks per run (default 1)")
     p.add_argument("--runs-dir", type=Path, default=REPO / "runs" / "figures")
     p.add_argument("--out", type=Path, default=HERE / "figures", help="figures and tables")
     args = p.parse_args()

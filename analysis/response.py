@@ -5,8 +5,10 @@ the road profile that gives its larger peak. Writes response.png and response.cs
 variant, profile, wavelength, peak from the run log, peak of the recomputed history).
 """
 
+import sys
+
 import numpy as np
-from common import load_runs, out_dir, parser, pyplot, save_figure, write_csv
+from common import load_runs, out_dir, parser, pyplot, save_figure, skip, write_csv
 
 from distga.model import reference_response
 from distga.model.params import LAMBDAS
@@ -21,6 +23,9 @@ def main() -> None:
     rows = []
     for run in load_runs(args.runs):
         prob = run.job.values["problem"]
+        if prob["kind"] != "suspension":
+            skip(run, f"a {run.variant} problem, not the suspension: no response to draw")
+            continue
         x = SuspensionProblem(run.variant).full_designs(np.asarray(run.best["design"])[None])[0]
         k = int(np.argmax(run.best["peaks"]))
         n_steps = round(prob["t_end"] / prob["dt"])
@@ -30,6 +35,8 @@ def main() -> None:
             t, acc, lw=1, label=f"{run.label} ({run.variant}, profile {k + 1}, peak {peak:.4g})"
         )
         rows.append([run.label, run.variant, k + 1, LAMBDAS[k], peak, float(np.abs(acc).max())])
+    if not rows:
+        sys.exit("error: none of the runs is of the suspension problem")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("seat acceleration $\\ddot q_1$ [m/s$^2$]")
     ax.set_title("Response of the best designs (cf. paper Fig. 5)")

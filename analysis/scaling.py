@@ -24,7 +24,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from common import out_dir  # noqa: E402
+from common import mpiexec, out_dir  # noqa: E402
 
 from distga.config import job_from_text  # noqa: E402
 from distga.perfmodel import (  # noqa: E402
@@ -86,11 +86,8 @@ def load(paths):
 
 def measure_message_seconds() -> float:
     """Round trip of a task and its result between two ranks, with this environment's MPI."""
-    exe = Path(sys.executable).parent / "mpiexec"
-    ver = subprocess.run([str(exe), "--version"], capture_output=True, text=True).stdout
-    extra = ["--allow-run-as-root", "--oversubscribe"] if "Open MPI" in ver else []
     out = subprocess.run(
-        [str(exe), *extra, "-n", "2", sys.executable, "-m", "distga.parallel.pingpong"],
+        [*mpiexec(), "-n", "2", sys.executable, "-m", "distga.parallel.pingpong"],
         capture_output=True,
         text=True,
         timeout=120,

@@ -27,17 +27,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-from distga.runlog import RunReader
+from common import distga_command, mpiexec, out_dir, positive_int
 
-BIN = Path(sys.executable).parent
+from distga.runlog import RunReader
 
 
 def default_launcher() -> str:
-    exe = BIN / "mpiexec"
-    exe = str(exe) if exe.exists() else "mpiexec"
-    out = subprocess.run([exe, "--version"], capture_output=True, text=True)
-    extra = " --allow-run-as-root --oversubscribe" if "Open MPI" in out.stdout else ""
-    return exe + extra + " -n {n}"
+    return shlex.join(mpiexec()) + " -n {n}"
 
 
 def summarise(path: Path) -> dict:
@@ -61,7 +57,7 @@ def summarise(path: Path) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--job", required=True)
-    ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--ranks", type=positive_int, nargs="+", default=[1, 2])
     ap.add_argument("--out-dir", required=True, type=Path)
     ap.add_argument("--launcher", default=None, help='e.g. "srun -n {n}" (default: mpiexec)')
     ap.add_argument("--weak", action="store_true", help="population = base x ranks")
@@ -70,7 +66,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument(
         "--repeats",
-        type=int,
+        type=positive_int,
         default=1,
         help="run the sweep this many times, interleaved, and keep each rank "
         "count's fastest run (shared machines are noisy)",
@@ -82,7 +78,7 @@ def main(argv=None) -> int:
         "(with --ranks starting at 1, strong scaling)",
     )
     args = ap.parse_args(argv)
-    args.out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir(args.out_dir, "--out-dir")
     launcher = args.launcher or default_launcher()
     label = args.label or ("weak" if args.weak else "strong")
     base_pop = None
@@ -102,7 +98,7 @@ def main(argv=None) -> int:
             out = args.out_dir / f"{label}-n{n}.h5"
             tmp = out.with_name(f"{out.stem}.try{rep}.h5")
             cmd = shlex.split(launcher.format(n=n)) + [
-                str(BIN / "distga"),
+                *distga_command(),
                 "run",
                 args.job,
                 "--out",

@@ -12,22 +12,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-from common import FINISHED
+from common import FINISHED, distga_command, out_dir, positive_int
 
 from distga.config import JobError, job_from_text, load_job
 from distga.runlog import RunLogError, RunReader
-
-BIN = Path(sys.executable).parent
-
-
-def launcher(ranks: int) -> list[str]:
-    cmd = [sys.executable, "-m", "distga"]
-    if ranks <= 1:
-        return cmd
-    mpiexec = str(BIN / "mpiexec") if (BIN / "mpiexec").exists() else "mpiexec"
-    v = subprocess.run([mpiexec, "--version"], capture_output=True, text=True, timeout=60)
-    extra = ["--oversubscribe"] if "Open MPI" in v.stdout + v.stderr else []
-    return [mpiexec, *extra, "-n", str(ranks), *cmd]
 
 
 def action(out: Path, job_path: str, sets: list[str], seed: int, overwrite: bool) -> str:
@@ -53,9 +41,9 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--jobs", nargs="+", required=True, metavar="JOB.toml", help="job files")
-    p.add_argument("--seeds", type=int, default=20, help="seeds 1..N (default 20)")
+    p.add_argument("--seeds", type=positive_int, default=20, help="seeds 1..N (default 20)")
     p.add_argument("--out-dir", type=Path, required=True, help="folder for the run logs")
-    p.add_argument("--ranks", type=int, default=1, help="MPI ranks per run (default 1)")
+    p.add_argument("--ranks", type=positive_int, default=1, help="MPI ranks per run (default 1)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--overwrite", action="store_true", help="run every file again")
     args = p.parse_args()
@@ -63,8 +51,8 @@ def main() -> None:
         jobs = {j: load_job(j, args.set) for j in args.jobs}
     except JobError as e:
         sys.exit(f"error: {e}")
-    args.out_dir.mkdir(parents=True, exist_ok=True)
-    cmd = launcher(args.ranks)
+    out_dir(args.out_dir, "--out-dir")
+    cmd = distga_command(args.ranks)
     failed = 0
     for job_path, job in jobs.items():
         name = job.values["name"] or Path(job_path).stem

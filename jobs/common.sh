@@ -38,7 +38,9 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 
 # distga_run_or_resume OUT JOB [ARGS...]
 # Continue OUT if it exists (a requeued, rerun or resubmitted job), else start
-# JOB writing OUT, with ARGS. Launches with $DISTGA_LAUNCHER ("srun",
+# JOB writing OUT, with ARGS. A resume passes JOB and ARGS too: distga refuses
+# (exit 2, naming the differences) an OUT that another job, seed or --set wrote,
+# instead of going on with it. Launches with $DISTGA_LAUNCHER ("srun",
 # "mpiexec -n 8", ...), set by the calling script. Returns distga's exit status.
 distga_run_or_resume() {
     local out=$1 job=$2
@@ -47,7 +49,7 @@ distga_run_or_resume() {
     if [ -f "$out" ]; then
         echo "distga: $out exists, resuming it"
         # shellcheck disable=SC2086 # the launcher is a command line, split on purpose
-        $DISTGA_LAUNCHER distga resume "$out"
+        $DISTGA_LAUNCHER distga run "$job" --out "$out" --resume "$@"
     else
         # shellcheck disable=SC2086
         $DISTGA_LAUNCHER distga run "$job" --out "$out" "$@"

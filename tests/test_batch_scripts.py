@@ -264,7 +264,11 @@ def test_slurm_paper_run_job_seed_and_sets_from_env(box):
 def test_slurm_paper_run_resumes_an_existing_output(box):
     box.touch("runs/paper-active-seed1.h5")
     ok(box.run("slurm/paper-run.sbatch"))
-    assert box.commands() == [["srun", "distga", "resume", "runs/paper-active-seed1.h5"]]
+    out = "runs/paper-active-seed1.h5"
+    assert box.commands() == [
+        ["srun", "distga", "run", "jobs/paper-active.toml", "--out", out, "--resume"]
+        + ["--seed", "1"]
+    ]
 
 
 @pytest.mark.parametrize("script", ["slurm/paper-run.sbatch", "slurm/seed-array.sbatch"])
@@ -301,7 +305,11 @@ def test_slurm_seed_array_uses_the_array_index_as_seed(box):
 def test_slurm_seed_array_resumes_an_existing_output(box):
     box.touch("runs/paper-active-seed3.h5")
     ok(box.run("slurm/seed-array.sbatch"))
-    assert box.commands() == [["srun", "distga", "resume", "runs/paper-active-seed3.h5"]]
+    out = "runs/paper-active-seed3.h5"
+    assert box.commands() == [
+        ["srun", "distga", "run", "jobs/paper-active.toml", "--out", out, "--resume"]
+        + ["--seed", "3"]
+    ]
 
 
 def scaling_commands(kind, ranks, out_dir, launcher, job="jobs/scaling-cost.toml", extra=()):
@@ -365,8 +373,10 @@ def test_pbs_paper_run_starts_a_fresh_run_in_the_submit_dir(box):
 def test_pbs_paper_run_resumes_an_existing_output(box):
     box.touch("runs/paper-active-seed1.h5")
     ok(box.run("pbs/paper-run.pbs"))
+    out = "runs/paper-active-seed1.h5"
     assert box.commands() == [
-        ["mpiexec", "-n", str(NPROCS), "distga", "resume", "runs/paper-active-seed1.h5"]
+        ["mpiexec", "-n", str(NPROCS), "distga", "run", "jobs/paper-active.toml", "--out", out]
+        + ["--resume", "--seed", "1"]
     ]
 
 
@@ -417,7 +427,10 @@ def test_pbs_seed_array_uses_the_array_index_as_seed(box):
     box.log.unlink()
     box.touch(out)  # the fake distga writes nothing
     ok(box.run("pbs/seed-array.pbs"))
-    assert box.commands() == [["mpiexec", "-n", str(NPROCS), "distga", "resume", out]]
+    assert box.commands() == [
+        ["mpiexec", "-n", str(NPROCS), "distga", "run", "jobs/paper-active.toml", "--out", out]
+        + ["--resume", "--seed", "3"]
+    ]
 
 
 @pytest.mark.parametrize("kind", ["strong", "weak"])
