@@ -395,3 +395,34 @@ def test_scripts_tell_apart_or_skip_runs_they_cannot_compare(made, tmp_path):
         out = tmp_path / "t" / "tables.md" if name == "convergence" else tmp_path / "x"
         p = script(name, *args, "--out", out, check=False)
         assert p.returncode != 0 and message in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+    # the response of an analytic run: skipped; of nothing but such runs: an error
+    r = script("response", active, analytic, "--out", tmp_path / "r")
+    assert "skipped" in r.stderr and "analytic" in r.stderr
+    assert len(table(tmp_path / "r" / "response.csv")) == 1
+    p = script("response", analytic, "--out", tmp_path / "r2", check=False)
+    assert p.returncode != 0 and "Traceback" not in p.stderr
+
+
+def test_sweep_scripts_refuse_bad_counts_and_a_file_as_out_dir(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    cases = [
+        ("study", ["--jobs", ACTIVE, "--seeds", 0, "--out-dir", tmp_path / "s"], "--seeds"),
+        ("study", ["--jobs", ACTIVE, "--ranks", 0, "--out-dir", tmp_path / "s"], "--ranks"),
+        ("study", ["--jobs", ACTIVE, "--out-dir", afile], "not a folder"),
+        ("islands_study", ["--ranks", 0, "--out-dir", tmp_path / "i"], "--ranks"),
+        ("islands_study", ["--seeds", 1, "--out-dir", afile], "not a folder"),
+        (
+            "scaling_run",
+            ["--job", ACTIVE, "--repeats", 0, "--out-dir", tmp_path / "x"],
+            "--repeats",
+        ),
+        ("scaling_run", ["--job", ACTIVE, "--ranks", 1, 0, "--out-dir", tmp_path / "x"], "--ranks"),
+        ("scaling_run", ["--job", ACTIVE, "--out-dir", afile], "not a folder"),
+    ]
+    for name, args, message in cases:
+        p = script(name, *args, check=False)
+        assert p.returncode != 0 and message in p.stderr, (name, args, p.stderr)
+        assert "Traceback" not in p.stderr, (name, p.stderr)
+    assert not (tmp_path / "s").exists() and not (tmp_path / "x").exists()
