@@ -154,6 +154,41 @@ def test_exception_on_the_master_ends_the_job(tmp_path):
         assert "rank 0" in f.attrs["stop_reason"]
 
 
+THREAD_FAULT = """
+import threading
+import numpy as np
+from mpi4py import MPI
+from distga.problems import SuspensionProblem
+from distga.parallel import MasterWorkerEvaluator, serve
+
+class Faulty(SuspensionProblem):  # fails in the master's own blocks, on its helper thread
+    def evaluate(self, X):
+        if threading.current_thread() is not threading.main_thread():
+            raise FloatingPointError("injected fault in the master's block")
+        return super().evaluate(X)
+
+comm = MPI.COMM_WORLD
+p = Faulty("active", repeat=10)
+if comm.rank == 0:
+    ev = MasterWorkerEvaluator(p, comm)
+    ev.warm_up()
+    X = p.lower + (p.upper - p.lower) * np.random.default_rng(1).random((100, p.n_var))
+    try:
+        ev.analyse(X)
+    except FloatingPointError as e:
+        print("RAISED", e)
+    ev.close(0)
+else:
+    serve(p, comm)
+"""
+
+
+def test_exception_in_the_masters_own_block_is_raised():
+    r = run_python(THREAD_FAULT, 2, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "RAISED injected fault in the master's block" in r.stdout
+
+
 def test_unwritable_out_path_fails_fast_on_every_rank(tmp_path):
     t0 = time.monotonic()
     r = run(["run", JOB, "--out", str(tmp_path / "missing" / "x.h5")] + SMALL, n=2, timeout=60)

@@ -42,11 +42,11 @@ master notices a stop request while it waits.
 from __future__ import annotations
 
 import os
+import threading
 import time
 import traceback
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import wait
 
 import numpy as np
 from mpi4py import MPI
@@ -114,6 +114,14 @@ def _timed_task(problem: Problem, designs: np.ndarray, part: int) -> tuple[np.nd
     return result, time.perf_counter() - t0
 
 
+def _signalled_task(done, problem: Problem, designs: np.ndarray, part: int):
+    """``_timed_task`` on the helper thread, releasing the lock ``done`` at its end."""
+    try:
+        return _timed_task(problem, designs, part)
+    finally:
+        done.release()
+
+
 def raise_remote(comm, status, tag: int) -> None:
     """Receive the error message ``status`` announces and raise it as ``RemoteError``."""
     src = status.Get_source()
@@ -167,6 +175,10 @@ class MasterWorkerEvaluator:
         self.min_parallel_seconds = min_parallel_seconds
         self._seconds_per_design: float | None = None
         self._helper = None  # the thread that runs the master's chunks of costly batches
+        # held while a chunk runs on the helper, released by it at the end: waiting on it
+        # costs a few microseconds (concurrent.futures.wait cost some 40 a call, and the
+        # master waits on its block a hundred times a generation)
+        self._block_done = threading.Lock()
         self._closed = False
 
     def warm_up(self) -> float:
@@ -298,7 +310,10 @@ class MasterWorkerEvaluator:
 
                 self._helper = ThreadPoolExecutor(1, thread_name_prefix="distga-master")
             s, c, part = chunk
-            future = self._helper.submit(_timed_task, self.problem, designs[s : s + c], part)
+            self._block_done.acquire()
+            future = self._helper.submit(
+                _signalled_task, self._block_done, self.problem, designs[s : s + c], part
+            )
             running.append((chunk, future))
 
         def collect() -> None:
@@ -348,7 +363,8 @@ class MasterWorkerEvaluator:
                 while (next_row < n or pending) and not dropping and len(outstanding[src]) < depth:
                     send(src, take())
                 continue
-            if running and running[0][1].done():
+            if running and self._block_done.acquire(blocking=False):  # the block is done
+                self._block_done.release()
                 collect()
                 continue
             if not dropping and self.stop_requested():
@@ -372,7 +388,8 @@ class MasterWorkerEvaluator:
                     timeout = THREAD_POLL_SECONDS if dry else RELAXED_POLL_SECONDS
                 else:
                     timeout = LAST_POLL_SECONDS  # nothing to hand out: wait for the block
-                wait([running[0][1]], timeout=timeout)
+                if self._block_done.acquire(timeout=timeout):  # done: collected above
+                    self._block_done.release()
             elif any(outstanding.values()):
                 _poll(self.comm, MPI.ANY_SOURCE, MPI.ANY_TAG, status)
         if dropping:
