@@ -152,7 +152,7 @@ def load_run(path, label: str | None = None) -> Run:
             path=path,
             label=label or path.stem,
             attrs=dict(r.attrs),
-            job=job_from_text(r.job, source=f"{path} (stored job)"),
+            job=job_from_text(r.job, source=f"{path} (stored job)", stored=True),
             names=r.names,
             generations=r.generations,
             n_islands=r.n_islands,

@@ -42,7 +42,7 @@ PREDICT = (16, 64, 256, 1024)
 def _setup(r) -> tuple:
     """What must agree between the runs of one scaling study: the problem and the GA but
     its population (weak scaling scales it)."""
-    job = job_from_text(r.job).values
+    job = job_from_text(r.job, stored=True).values
     ga = {k: v for k, v in job["ga"].items() if k != "population"}
     return repr(job["problem"]), repr(sorted(ga.items())), repr(job["cache"])
 

@@ -24,7 +24,7 @@ def action(out: Path, job_path: str, sets: list[str], seed: int, overwrite: bool
         return "run"
     try:
         with RunReader(out) as r:
-            status, stored = r.status, job_from_text(r.job).values
+            status, stored = r.status, job_from_text(r.job, stored=True).values
     except RunLogError:
         return "overwrite"
     if overwrite or status == "failed":

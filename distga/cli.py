@@ -141,13 +141,17 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
             stored = r.job
     except RunLogError as e:
         raise UsageError(f"--resume: {e}") from None
-    job = job_from_text(stored, source=f"{out} (stored job)")
+    try:
+        job = job_from_text(stored, source=f"{out} (stored job)", stored=True)
+        if job_path is not None or overrides or seed is not None:
+            asked = (
+                load_job(job_path, overrides, seed)
+                if job_path
+                else job_from_text(stored, overrides, seed, stored=True)
+            )
+    except JobError as e:  # one line and exit 2, on one rank or under mpiexec alike
+        raise UsageError(str(e)) from None
     if job_path is not None or overrides or seed is not None:
-        asked = (
-            load_job(job_path, overrides, seed)
-            if job_path
-            else job_from_text(stored, overrides, seed)
-        )
         diff = [
             f"{s}.{k}: stored {job.values[s][k]!r}, given {asked.values[s][k]!r}"
             for s in job.values

@@ -203,8 +203,9 @@ def _check_bounds(bounds: dict) -> dict:
     return out
 
 
-def validate(raw: dict) -> Job:
-    """Check a parsed TOML document against ``SCHEMA``; fill defaults."""
+def validate(raw: dict, other_kind_keys: bool = False) -> Job:
+    """Check a parsed TOML document against ``SCHEMA``; fill defaults. ``other_kind_keys``:
+    allow ``[problem]`` keys that the job's kind of problem does not read."""
     values: dict[str, Any] = {}
     for k, v in raw.items():
         if k in TOP_LEVEL:
@@ -231,6 +232,8 @@ def validate(raw: dict) -> Job:
                 out[k] = key.default
         values[section] = out
     values["problem"]["bounds"] = _check_bounds(values["problem"]["bounds"])
+    if not other_kind_keys:
+        _check_kind_keys(values["problem"])
     _cross_checks(values)
     return Job(values)
 
@@ -242,8 +245,9 @@ KIND_KEYS = {
 }
 
 
-def _cross_checks(v: dict) -> None:
-    ga, prob, isl = v["ga"], v["problem"], v["islands"]
+def _check_kind_keys(prob: dict) -> None:
+    """A ``[problem]`` key that the job's kind does not read is an error (unless it has
+    its default value, as a stored job lists every key)."""
     for kind, keys in KIND_KEYS.items():
         for k in keys:
             if prob["kind"] != kind and prob[k] != SCHEMA["problem"][k].default:
@@ -251,6 +255,10 @@ def _cross_checks(v: dict) -> None:
                     f"problem.{k}: only the {kind} problem reads it (this job's "
                     f"problem.kind is {prob['kind']!r}); remove it or set kind = {kind!r}"
                 )
+
+
+def _cross_checks(v: dict) -> None:
+    ga, prob, isl = v["ga"], v["problem"], v["islands"]
     if ga["elitism"] >= ga["population"]:
         raise JobError(
             f"ga.elitism: {ga['elitism']} is out of range; allowed: an integer in "
@@ -355,8 +363,15 @@ def load_job(path: str | Path, overrides: list[str] | None = None, seed: int | N
 
 
 def job_from_text(
-    text: str, overrides: list[str] | None = None, seed: int | None = None, source: str = "job"
+    text: str,
+    overrides: list[str] | None = None,
+    seed: int | None = None,
+    source: str = "job",
+    stored: bool = False,
 ) -> Job:
+    """Parse and validate a job's TOML text. ``stored``: the job text of a run log, as
+    it ran: keys of the other problem kind, which earlier versions took and ignored,
+    are let through (they change nothing), so such a log can still be resumed and read."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -364,7 +379,7 @@ def job_from_text(
     raw = apply_overrides(raw, overrides or [])
     if seed is not None:
         raw["seed"] = seed
-    return validate(raw)
+    return validate(raw, other_kind_keys=stored)
 
 
 def _toml_value(v: Any) -> str:

@@ -309,8 +309,9 @@ class Runner:
 
 def prefill(caches: list[FitnessCache], job: Job, paths) -> None:
     """Fill each of ``caches`` (one object listed twice is filled once) from earlier
-    runs' logs of the same problem and encoding (``--warm-cache``): every design they
-    analysed, from every population."""
+    runs' logs of the same problem and encoding (``--warm-cache``): every design their
+    logs hold, from every population (an island's design that a migrant displaced
+    before it was logged is not among them)."""
     distinct = list({id(c): c for c in caches}.values())
     for path in paths:
         check_warm_log(job, path)
@@ -328,7 +329,7 @@ def check_warm_log(job: Job, path) -> None:
     if job.section("cache")["scope"] != "run":
         raise ValueError('--warm-cache needs cache.scope = "run"')
     with RunReader(path) as r:
-        other = job_from_text(r.job)
+        other = job_from_text(r.job, stored=True)
     theirs = (other.problem_spec(), other.ga_config().bits_per_variable, other.ga_config().gray)
     mine = (job.problem_spec(), job.ga_config().bits_per_variable, job.ga_config().gray)
     if theirs != mine:

@@ -356,3 +356,32 @@ def test_a_serial_run_does_not_start_mpi():
     env = {k: v for k, v in os.environ.items() if k != "DISTGA_MPI"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert r.stdout.strip() == "False", r.stderr
+
+
+def test_a_stored_job_with_a_key_of_the_other_kind_still_resumes(tmp_path):
+    """Earlier versions took and ignored, say, problem.repeat on the analytic problem; a
+    log of theirs resumes (the key is now an error in a job file, not in a stored job)."""
+    out = tmp_path / "old.h5"
+    job = str(REPO / "jobs" / "scaling-analytic.toml")
+    sets = ["--set", "ga.max_generations=6", "--set", "ga.population=10", "--quiet"]
+    assert main(["run", job, "--out", str(out), *sets]) == 0
+    with h5py.File(out, "r+") as f:
+        text = f.attrs["job"].replace("repeat = 1\n", "repeat = 3\n", 1)
+        assert "repeat = 3" in text
+        f.attrs["job"] = text
+        f.attrs["status"] = "interrupted"
+    assert main(["resume", str(out), "--quiet"]) == 0
+    with RunReader(out) as r:
+        assert r.status == "max_generations" and r.generations == 6
+
+
+@pytest.mark.mpi
+def test_a_bad_job_given_to_resume_under_mpiexec_is_one_line(tmp_path):
+    out = tmp_path / "r.h5"
+    assert main(["run", ACTIVE, "--out", str(out), *QUICK]) == 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[ga]\npopulation = 0\n")
+    for job in (str(bad), str(tmp_path / "missing.toml")):
+        r = run(["run", job, "--out", str(out), "--resume"], n=2, timeout=60)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.count("distga: error:") == 1, r.stderr
