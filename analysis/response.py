@@ -13,6 +13,7 @@ from common import load_runs, out_dir, parser, pyplot, save_figure, skip, write_
 from distga.model import reference_response
 from distga.model.params import LAMBDAS
 from distga.problems import SuspensionProblem
+from distga.problems.suspension import steps_of
 
 
 def main() -> None:
@@ -28,7 +29,7 @@ def main() -> None:
             continue
         x = SuspensionProblem(run.variant).full_designs(np.asarray(run.best["design"])[None])[0]
         k = int(np.argmax(run.best["peaks"]))
-        n_steps = round(prob["t_end"] / prob["dt"])
+        n_steps = steps_of(prob["t_end"], prob["dt"])
         t, _, acc, _ = reference_response(x, LAMBDAS[k], prob["dt"], n_steps)
         peak = float(run.best["peaks"][k])
         ax.plot(

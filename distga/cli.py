@@ -141,9 +141,10 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
             stored = r.job
     except RunLogError as e:
         raise UsageError(f"--resume: {e}") from None
+    asking = job_path is not None or overrides or seed is not None
     try:
         job = job_from_text(stored, source=f"{out} (stored job)", stored=True)
-        if job_path is not None or overrides or seed is not None:
+        if asking:
             asked = (
                 load_job(job_path, overrides, seed)
                 if job_path
@@ -151,7 +152,7 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
             )
     except JobError as e:  # one line and exit 2, on one rank or under mpiexec alike
         raise UsageError(str(e)) from None
-    if job_path is not None or overrides or seed is not None:
+    if asking:
         diff = [
             f"{s}.{k}: stored {job.values[s][k]!r}, given {asked.values[s][k]!r}"
             for s in job.values
@@ -315,7 +316,7 @@ def _main(argv: list[str] | None = None, stop: StopFlag | None = None) -> int:
         return run_bench(args.batches, args.seconds)
     # from here on (from the process start, through ``distga.entry``) a signal stops the
     # run cleanly, even one that comes while the job is checked and the kernels load:
-    # the run then stops after its first generation
+    # the run then stops at its first chance
     previous = None
     if stop is None:
         stop = StopFlag()
@@ -332,7 +333,8 @@ def _run_command(args, stop: StopFlag) -> int:
     from . import parallel
 
     comm = parallel.world()
-    stop.install()  # again: starting MPI may have set handlers of its own
+    if comm is not None:
+        stop.install()  # again: starting MPI may have set handlers of its own
     if comm is not None and comm.Get_size() > 1:
         return parallel.main_mpi(
             comm, args, prepare_run, functools.partial(run_job, stop=stop), UsageError
@@ -353,21 +355,17 @@ def _run_command(args, stop: StopFlag) -> int:
     return run_job(job, out, resume, args, evaluator, stop)
 
 
-def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag | None = None) -> int:
-    """Run on this process (rank 0); returns the exit code. ``stop``: the installed
-    signal flag (one is installed here, for the run, when none is given)."""
-    previous = None
-    if stop is None:
-        stop = StopFlag()
-        previous = stop.install()
+def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag) -> int:
+    """Run on this process (rank 0); returns the exit code. ``stop``: the signal flag,
+    its handlers installed."""
     evaluator.stop_requested = stop
     common = dict(
         quiet=args.quiet,
         overwrite=getattr(args, "overwrite", False),
         stop_requested=stop,
         print_fn=say,
+        warm_logs=getattr(args, "warm_cache", []),
     )
-    common["warm_logs"] = getattr(args, "warm_cache", [])
     if job.section("islands")["count"] > 1:
         from .islands import IslandRunner
 
@@ -382,7 +380,4 @@ def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag | None
     except Exception:
         traceback.print_exc()
         return 1
-    finally:
-        if previous is not None:
-            StopFlag.restore(previous)
     return EXIT_INTERRUPTED if result.status == "interrupted" else 0
