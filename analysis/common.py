@@ -245,18 +245,14 @@ def out_dir(path: Path, label: str = "--out") -> Path:
 
 
 def mpiexec() -> list[str]:
-    """This environment's ``mpiexec``: the one beside this Python (the MPI wheel's), else
-    the one on PATH (a cluster's), with the flags Open MPI needs to run here."""
-    import shutil
-    import subprocess
+    """This environment's ``mpiexec`` (``distga.parallel.launch.mpiexec_command``: the one
+    beside this Python, else the one on PATH, with the flags Open MPI needs here)."""
+    from distga.parallel.launch import mpiexec_command
 
-    beside = Path(sys.executable).parent / "mpiexec"
-    exe = str(beside) if beside.exists() else shutil.which("mpiexec")
-    if exe is None:
+    cmd = mpiexec_command()
+    if cmd is None:
         sys.exit("error: no mpiexec beside this Python or on PATH (needed for --ranks > 1)")
-    v = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=60)
-    extra = ["--allow-run-as-root", "--oversubscribe"] if "Open MPI" in v.stdout + v.stderr else []
-    return [exe, *extra]
+    return cmd
 
 
 def distga_command(ranks: int = 1) -> list[str]:

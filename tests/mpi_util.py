@@ -2,25 +2,28 @@
 
 from __future__ import annotations
 
+import functools
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+from distga.parallel.launch import mpiexec_command
+
 REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
+
+
+@functools.lru_cache(maxsize=1)
+def _launcher() -> tuple[str, ...]:
+    cmd = mpiexec_command(os.environ.get("DISTGA_TEST_MPIEXEC") or None)
+    if cmd is None:
+        raise RuntimeError("no mpiexec beside this Python or on PATH")
+    return tuple(cmd)
 
 
 def mpiexec() -> list[str]:
     """The mpiexec of this environment (the MPI wheel's), with the flags it needs."""
-    exe = os.environ.get("DISTGA_TEST_MPIEXEC") or str(BIN / "mpiexec")
-    if not Path(exe).exists():
-        exe = shutil.which("mpiexec") or exe
-    out = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=30)
-    if "Open MPI" in out.stdout + out.stderr or "OpenRTE" in out.stdout + out.stderr:
-        return [exe, "--allow-run-as-root", "--oversubscribe"]
-    return [exe]
+    return list(_launcher())
 
 
 def distga_cmd() -> list[str]:

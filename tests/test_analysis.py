@@ -426,3 +426,28 @@ def test_sweep_scripts_refuse_bad_counts_and_a_file_as_out_dir(tmp_path):
         assert p.returncode != 0 and message in p.stderr, (name, args, p.stderr)
         assert "Traceback" not in p.stderr, (name, p.stderr)
     assert not (tmp_path / "s").exists() and not (tmp_path / "x").exists()
+
+
+def test_the_mpi_launcher_is_found_beside_python_then_on_path(tmp_path, monkeypatch):
+    """``mpiexec_command`` (tests and the sweep scripts): the launcher beside this Python,
+    else the one on PATH, with Open MPI's flags for root and oversubscription; None
+    where there is none."""
+    from distga.parallel.launch import mpiexec_command
+
+    def fake(folder, banner):
+        folder.mkdir()
+        exe = folder / "mpiexec"
+        exe.write_text(f"#!/bin/sh\necho '{banner}'\n")
+        exe.chmod(0o755)
+        return str(exe)
+
+    beside = fake(tmp_path / "venv", "mpiexec (OpenRTE) 4.1.6")
+    on_path = fake(tmp_path / "site", "HYDRA build details: Version: 4.2.0")
+    monkeypatch.setenv("PATH", str(tmp_path / "site"))
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "venv" / "python"))
+    assert mpiexec_command() == [beside, "--allow-run-as-root", "--oversubscribe"]
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "nowhere" / "python"))
+    assert mpiexec_command() == [on_path]
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    assert mpiexec_command() is None
+    assert mpiexec_command(on_path) == [on_path]

@@ -388,8 +388,9 @@ class MasterWorkerEvaluator:
                     timeout = THREAD_POLL_SECONDS if dry else RELAXED_POLL_SECONDS
                 else:
                     timeout = LAST_POLL_SECONDS  # nothing to hand out: wait for the block
-                if self._block_done.acquire(timeout=timeout):  # done: collected above
+                if self._block_done.acquire(timeout=timeout):  # the block is done
                     self._block_done.release()
+                    collect()
             elif any(outstanding.values()):
                 _poll(self.comm, MPI.ANY_SOURCE, MPI.ANY_TAG, status)
         if dropping:
