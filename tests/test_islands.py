@@ -307,3 +307,21 @@ def test_more_islands_than_ranks(tmp_path):
     for n in (2, 3):
         for k, v in hists[None].items():
             assert np.array_equal(hists[n][k], v), (n, k)
+
+
+@pytest.mark.mpi
+def test_island_tasks_over_the_eager_limit_do_not_deadlock(tmp_path):
+    """Four islands of 1000 on 2 ranks: rank 1 leads islands 2 and 3, whose tasks (64 kB
+    each) and results are over the eager limit; rank 0 must not block sending island 3's
+    task while rank 1 waits to return island 2's result."""
+    big = [*QUICK, "--set", "islands.count=4", "--set", "ga.population=1000"]
+    big += ["--set", "ga.max_generations=3"]
+    hists = {}
+    for n in (None, 2):
+        out = tmp_path / f"big{n}.h5"
+        r = run(["run", JOB, "--out", str(out), "--seed", "2", *big], n=n, timeout=120)
+        assert r.returncode == 0, r.stderr
+        with h5py.File(out, "r") as f:
+            hists[n] = [f[f"populations/{i}/genomes"][()] for i in range(4)]
+    for a, b in zip(hists[None], hists[2]):
+        assert np.array_equal(a, b)

@@ -66,6 +66,22 @@ def test_same_history_on_1_2_3_4_ranks(tmp_path):
         assert h["rank_designs"][:, 1:].sum() > 0  # the workers did work
 
 
+def test_messages_over_the_eager_limit_do_not_deadlock(tmp_path):
+    """A population of 4000: tasks of hundreds of designs and their results are far over
+    any MPI's eager limit, where a blocking send of a task waits for the worker, which
+    waits to hand in its result. The run ends, with the serial run's history."""
+    big = ["--set", "ga.population=4000", "--set", "ga.max_generations=2", "--quiet"]
+    hist = {}
+    for n in (None, 2):
+        out = tmp_path / f"big{n}.h5"
+        r = run(["run", JOB, "--out", str(out), "--seed", "3", *big], n=n, timeout=120)
+        assert r.returncode == 0, r.stderr
+        hist[n] = _history(out)
+    assert hist[2]["rank_designs"][:, 1].sum() > 0  # rank 1 took tasks
+    for k in ("genomes", "objective", "constraints", "best"):
+        assert np.array_equal(hist[2][k], hist[None][k]), k
+
+
 SERIAL_VS_MPI = """
 import numpy as np
 from mpi4py import MPI

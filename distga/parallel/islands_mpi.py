@@ -61,6 +61,7 @@ class MPIRouter:
         self._width = 1 + problem.n_constraints + problem.n_peaks + 1
         self._pending: dict[int, int] = {}  # island -> its leader, in the order sent
         self._local: list[tuple[int, np.ndarray]] = []  # the islands of rank 0's own group
+        self._sends: list = []  # the task sends in flight
         self._timing = RankTiming.zeros(self.n_ranks)
         self.stop_requested = None
 
@@ -75,7 +76,9 @@ class MPIRouter:
         msg = np.empty(1 + designs.size)
         msg[0] = len(designs)
         msg[1:] = designs.ravel()
-        self.world.Send(msg, dest=leader, tag=TAG_ITASK)
+        # not a blocking send: a leader over the eager limit away would wait for it while
+        # its result for an earlier island waits for rank 0
+        self._sends.append(self.world.Isend(msg, dest=leader, tag=TAG_ITASK))
         self._pending[island] = leader
 
     def collect(self) -> dict[int, Evaluation]:
@@ -105,6 +108,8 @@ class MPIRouter:
             rows = buf[2 + 4 * gs :].reshape(n, self._width)
             out[island] = _unpack(rows, self.problem.n_constraints, self.problem.n_peaks)
         self._pending = {}
+        MPI.Request.Waitall(self._sends)  # every result is in: the sends are done
+        self._sends.clear()
         return out
 
     def _add(self, world_rank: int, t: RankTiming, j: int) -> None:

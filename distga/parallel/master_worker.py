@@ -175,6 +175,8 @@ class MasterWorkerEvaluator:
         self.min_parallel_seconds = min_parallel_seconds
         self._seconds_per_design: float | None = None
         self._helper = None  # the thread that runs the master's chunks of costly batches
+        # the task sends in flight (each request keeps its message alive until it is done)
+        self._sends: list = []
         # held while a chunk runs on the helper, released by it at the end: waiting on it
         # costs a few microseconds (concurrent.futures.wait cost some 40 a call, and the
         # master waits on its block a hundred times a generation)
@@ -283,7 +285,9 @@ class MasterWorkerEvaluator:
             msg[0], msg[1], msg[2], msg[3] = batch, s, c, part
             msg[4:] = designs[s : s + c].ravel()
             t0 = time.perf_counter()
-            self.comm.Send(msg, dest=worker, tag=TAG_TASK)
+            # never a blocking send: a task over the MPI's eager limit would wait for the
+            # worker's receive while the worker waits to hand in its last result
+            self._sends.append(self.comm.Isend(msg, dest=worker, tag=TAG_TASK))
             comm_s[0] += time.perf_counter() - t0
             outstanding[worker].append(chunk)
             self.sent += share(c, part)
@@ -393,6 +397,9 @@ class MasterWorkerEvaluator:
                     collect()
             elif any(outstanding.values()):
                 _poll(self.comm, MPI.ANY_SOURCE, MPI.ANY_TAG, status)
+        # every task's result is in, so every task arrived: this only frees the requests
+        MPI.Request.Waitall(self._sends)
+        self._sends.clear()
         if dropping:
             raise Interrupted("stop requested during a generation")
         wall = time.perf_counter() - t_start
