@@ -201,6 +201,39 @@ def test_a_killed_feeder_leaves_a_closed_file_marked_failed(tmp_path):
         assert np.array_equal(r.population()["objective"][2], _row(2)["objective"])
 
 
+STOPPED_FEEDER = textwrap.dedent(
+    """
+    import os, signal, sys
+    sys.path.insert(0, {tests!r})
+    from test_writer_process import SHAPES, _write
+    from distga.runlog import WriterProcess
+    w = WriterProcess().create({out!r}, {{"job": "x"}}, **SHAPES)
+    os.kill(w._proc.pid, signal.SIGSTOP)  # the writer answers only after we are gone
+    _write(w, 3)
+    print(w._proc.pid, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+    """
+)
+
+
+def test_a_feeder_dead_before_its_answers_still_gets_its_file_closed(tmp_path):
+    """The writer's answers meet a closed pipe (rank 0 died with them on their way): it
+    reads the input to its end and closes the file, marked failed, as when it finds the
+    end first."""
+    out = tmp_path / "s.h5"
+    code = STOPPED_FEEDER.format(tests=os.path.dirname(__file__), out=str(out))
+    p = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    child = int(p.stdout.readline())
+    assert p.wait(timeout=60) == -signal.SIGKILL
+    os.kill(child, signal.SIGCONT)
+    _, err = p.communicate(timeout=60)  # the writer holds stderr until it is done
+    assert "Traceback" not in err and "status failed" in err, err
+    with RunReader(out) as r:
+        assert r.status == "failed" and r.generations == 3
+
+
 def test_the_writer_is_not_bound_to_the_core_of_its_rank(tmp_path):
     # an MPI launcher that binds rank 0 to one core would otherwise put the writer there
     allowed = os.sched_getaffinity(0)

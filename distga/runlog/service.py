@@ -479,6 +479,7 @@ def _serve(rfd: int, wfd: int) -> int:
     failed = False  # after a failure only set_status and close are still tried
     status = "running"
     ended = False  # the feeding process died without closing
+    answering = True  # until rank 0 is found gone
     while not ended:
         frame = _read_frame(rfd)
         if frame is None:
@@ -548,7 +549,11 @@ def _serve(rfd: int, wfd: int) -> int:
             except BaseException:
                 failed = True
                 answers[-1] = pickle.dumps(traceback.format_exc())
-        _write_all(wfd, b"".join(_FRAME.pack(len(a)) + a for a in answers))
+        if answering:
+            try:
+                _write_all(wfd, b"".join(_FRAME.pack(len(a)) + a for a in answers))
+            except BrokenPipeError:  # rank 0 died: read its input to the end, then close
+                answering = False
         if writer is None and ended:
             return 0
     if writer is None:
