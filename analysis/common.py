@@ -245,9 +245,9 @@ def out_dir(path: Path, label: str = "--out") -> Path:
 
 
 def mpiexec() -> list[str]:
-    """This environment's ``mpiexec`` (``distga.parallel.launch.mpiexec_command``: the one
+    """This environment's ``mpiexec`` (``distga.mpiexec.mpiexec_command``: the one
     beside this Python, else the one on PATH, with the flags Open MPI needs here)."""
-    from distga.parallel.launch import mpiexec_command
+    from distga.mpiexec import mpiexec_command
 
     cmd = mpiexec_command()
     if cmd is None:

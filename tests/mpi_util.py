@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from distga.parallel.launch import mpiexec_command
+from distga.mpiexec import mpiexec_command
 
 REPO = Path(__file__).resolve().parents[1]
 

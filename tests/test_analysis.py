@@ -432,7 +432,7 @@ def test_the_mpi_launcher_is_found_beside_python_then_on_path(tmp_path, monkeypa
     """``mpiexec_command`` (tests and the sweep scripts): the launcher beside this Python,
     else the one on PATH, with Open MPI's flags for root and oversubscription; None
     where there is none."""
-    from distga.parallel.launch import mpiexec_command
+    from distga.mpiexec import mpiexec_command
 
     def fake(folder, banner):
         folder.mkdir()
