@@ -16,4 +16,7 @@ def main() -> int:
         stop.install()
     from .cli import main as cli_main
 
-    return cli_main(stop=stop)
+    code = cli_main(stop=stop)
+    if stop is not None:
+        stop.ignore()  # the run is over: a late repeat must not kill the exit (MPI's too)
+    return code

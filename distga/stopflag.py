@@ -57,6 +57,13 @@ class StopFlag:
         """Install the handlers; returns the previous ones (for ``restore``)."""
         return {s: signal.signal(s, self.handler) for s in self.SIGNALS}
 
+    def ignore(self) -> None:
+        """Ignore the signals from now on: the run has ended and its exit code is set.
+        (Python puts back the default action, which kills, before MPI finalises, so a
+        repeat of the request during the shutdown would end the process with it.)"""
+        for s in self.SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
+
     @staticmethod
     def restore(previous: dict) -> None:
         for s, h in previous.items():

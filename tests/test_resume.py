@@ -83,6 +83,24 @@ def _stop_signal():
     return signal.SIGUSR1 if "--oversubscribe" in mpiexec() else signal.SIGTERM
 
 
+@pytest.mark.mpi
+def test_repeats_of_the_signal_within_a_second_keep_exit_75(tmp_path):
+    """A scheduler and mpiexec both deliver the time-limit signal: repeats within the
+    debounce second, which land while the ranks shut down, must not kill them (Python puts
+    the default action back before MPI finalises)."""
+    out = tmp_path / "r.h5"
+    p = _spawn(["run", JOB, "--out", str(out), *SLOW], n=2)
+    _wait_generations(out, 3, p)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.9 and p.poll() is None:
+        p.send_signal(_stop_signal())  # to mpiexec, which forwards it to the ranks
+        time.sleep(0.05)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 75, err
+    with RunReader(out) as r:
+        assert r.status == "interrupted" and r.generations >= 3
+
+
 @pytest.mark.parametrize(
     "ranks,then",
     [
