@@ -325,3 +325,17 @@ def test_island_tasks_over_the_eager_limit_do_not_deadlock(tmp_path):
             hists[n] = [f[f"populations/{i}/genomes"][()] for i in range(4)]
     for a, b in zip(hists[None], hists[2]):
         assert np.array_equal(a, b)
+
+
+@pytest.mark.mpi
+def test_a_fault_in_an_island_group_names_its_world_rank(tmp_path):
+    """Two islands on 4 ranks: world rank 3 is rank 1 of island 1's group; its error
+    names rank 3, the rank mpiexec and its output use."""
+    out = tmp_path / "f.h5"
+    args = [*QUICK, "--set", "problem.repeat=10", "--set", "parallel.min_parallel_seconds=0"]
+    r = run(
+        ["run", JOB, "--out", str(out), *args], n=4, timeout=120, env={"DISTGA_TEST_FAULT": "3:2"}
+    )
+    assert r.returncode != 0
+    assert "injected test fault on rank 3" in r.stderr
+    assert "exception on rank 3" in r.stderr and "exception on rank 1" not in r.stderr

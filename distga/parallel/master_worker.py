@@ -122,12 +122,25 @@ def _signalled_task(done, problem: Problem, designs: np.ndarray, part: int):
         done.release()
 
 
+def world_rank(comm, rank: int) -> int:
+    """Rank ``rank`` of ``comm`` (an island's group, say) as a rank of ``COMM_WORLD``."""
+    if comm is MPI.COMM_WORLD:
+        return rank
+    mine, world = comm.Get_group(), MPI.COMM_WORLD.Get_group()
+    try:
+        return int(MPI.Group.Translate_ranks(mine, [rank], world)[0])
+    finally:
+        mine.Free()
+        world.Free()
+
+
 def raise_remote(comm, status, tag: int) -> None:
-    """Receive the error message ``status`` announces and raise it as ``RemoteError``."""
+    """Receive the error message ``status`` announces and raise it as ``RemoteError``
+    naming the rank of ``COMM_WORLD`` it came from (the rank mpiexec and its logs use)."""
     src = status.Get_source()
     buf = np.empty(status.Get_count(MPI.BYTE), dtype=np.uint8)
     comm.Recv(buf, source=src, tag=tag)
-    raise RemoteError(src, buf.tobytes().decode(errors="replace"))
+    raise RemoteError(world_rank(comm, src), buf.tobytes().decode(errors="replace"))
 
 
 def _pack(ev: Evaluation) -> np.ndarray:
