@@ -53,7 +53,8 @@ def measure(batches=(1, 64, 1024), min_seconds: float = 1.0, starts: bool = True
 
     p = SuspensionProblem("active")
     rng = np.random.default_rng(0)
-    X = p.lower + (p.upper - p.lower) * rng.random((max(batches), p.n_var))
+    n_ref = 16  # designs the reference is timed on
+    X = p.lower + (p.upper - p.lower) * rng.random((max(*batches, n_ref), p.n_var))
     p.evaluate(X[:1])
     wl = params.LAMBDAS
 
@@ -62,7 +63,6 @@ def measure(batches=(1, 64, 1024), min_seconds: float = 1.0, starts: bool = True
             reference_peaks(x, lam, p.dt, p.n_steps)
 
     reference(X[0])
-    n_ref = 16
     ref = _rate(lambda: [reference(x) for x in X[:n_ref]], n_ref, min_seconds)
     out = {"reference": ref, "fast": {}}
     for b in batches:

@@ -13,6 +13,7 @@ import functools
 import math
 import os
 import sys
+import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -120,11 +121,21 @@ def build_parser() -> argparse.ArgumentParser:
 def _check_out(path: Path, resume: bool, overwrite: bool, label: str = "--out") -> None:
     if path.is_dir():
         raise UsageError(f"{label} {path}: is a folder; give a file name")
+    if path.is_symlink() and not path.exists():
+        raise UsageError(f"{label} {path}: is a link to a missing file ({os.readlink(path)})")
+    if path.exists() and not path.is_file():
+        raise UsageError(f"{label} {path}: is not a regular file (a device, pipe or socket)")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise UsageError(f"{label} {path}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise UsageError(f"{label} {path}: folder {parent} is not writable")
+    try:  # a log is made (or, on resume, repaired) beside it: root passes os.access
+        fd, probe = tempfile.mkstemp(dir=parent, prefix=".distga-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise UsageError(
+            f"{label} {path}: cannot write in folder {parent} ({e.strerror})"
+        ) from None
     if resume:
         if not path.exists():
             raise UsageError(f"{label} {path}: no run log to resume")
@@ -139,6 +150,7 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
     try:
         with RunReader(out) as r:
             stored = r.job
+            r.verify()  # a damaged file: one line now, not a traceback after the warm-up
     except RunLogError as e:
         raise UsageError(f"--resume: {e}") from None
     asking = job_path is not None or overrides or seed is not None
@@ -184,6 +196,10 @@ def prepare_run(args) -> tuple:
     if args.overwrite and not args.resume and out.exists():
         _wait_for_writer(out, "overwritten")
     if args.resume:
+        if args.warm_cache:
+            raise UsageError(
+                "--warm-cache: only for a new run (a resumed run rebuilds its cache from its log)"
+            )
         _wait_for_writer(out)
         return _resume_job(out, args.job, args.overrides, args.seed), out, True
     try:
@@ -248,6 +264,10 @@ def cmd_info(args) -> int:
                     print(line)
         except RunLogError as e:
             print(f"distga: error: {e}", file=sys.stderr)
+            code = EXIT_USAGE
+        except (KeyError, OSError, RuntimeError, ValueError, TypeError) as e:
+            kind = type(e).__name__
+            print(f"distga: error: {path}: a damaged run log ({kind}: {e})", file=sys.stderr)
             code = EXIT_USAGE
     return code
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -104,7 +105,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         ),
     },
     "islands": {
-        "count": Key(int, 1, "an integer in 1..10000", _between(1, 10**4)),
+        # each island is some twenty datasets of the log: 1000 of them take the writer
+        # about 1.3 GB and 40 s to make
+        "count": Key(int, 1, "an integer in 1..1024", _between(1, 1024)),
         "migration_interval": Key(
             int, 5, "an integer in 1..1000000000 (generations)", _between(1, 10**9)
         ),
@@ -174,7 +177,13 @@ def _typename(kind: type) -> str:
 
 def _coerce(where: str, key: Key, value: Any) -> Any:
     if key.kind is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            digits = len(str(value))
+            raise JobError(
+                f"{where}: an integer of {digits} digits is out of range; allowed: {key.allowed}"
+            ) from None
     ok_type = isinstance(value, key.kind) and not (key.kind is int and isinstance(value, bool))
     if not ok_type:
         raise JobError(f"{where}: expected {_typename(key.kind)} ({key.allowed}); got {value!r}")
@@ -196,7 +205,10 @@ def _check_bounds(bounds: dict) -> dict:
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in lu)
         ):
             raise JobError(f"{where}: expected [lower, upper] (two numbers); got {lu!r}")
-        lo, hi = float(lu[0]), float(lu[1])
+        try:
+            lo, hi = float(lu[0]), float(lu[1])
+        except OverflowError:
+            raise JobError(f"{where}: a bound is out of range; need finite numbers") from None
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
             raise JobError(f"{where}: need 0 <= lower < upper, both finite; got [{lo}, {hi}]")
         out[name] = [lo, hi]
@@ -300,8 +312,15 @@ def _cross_checks(v: dict) -> None:
                     f"islands.edges: each edge must be [source, target] with islands "
                     f"0..{isl['count'] - 1}; got {e!r}"
                 )
+            if e[0] == e[1]:
+                raise JobError(f"islands.edges: {e!r} leads an island to itself")
+            if edges.count(e) > 1:
+                raise JobError(f"islands.edges: {e!r} is given {edges.count(e)} times")
     elif isl["edges"]:
         raise JobError('islands.edges: only used with islands.topology = "edges"')
+
+
+_TOO_LONG = f"an integer of more than {sys.get_int_max_str_digits()} digits is out of range"
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -318,10 +337,14 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     else:
         raise JobError(f"--set {text!r}: expected section.key=value, e.g. ga.population=50")
     try:
-        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+        doc = tomllib.loads(f"v = {value.strip()}")
     except tomllib.TOMLDecodeError:
-        parsed = value.strip()
-    return section, key, parsed
+        return section, key, value.strip()
+    except ValueError:  # an integer of thousands of digits
+        raise JobError(f"--set {path}: {_TOO_LONG}") from None
+    if len(doc) != 1:  # a newline in the value let more TOML in
+        raise JobError(f"--set {path}: the value must be one TOML value, not {value!r}")
+    return section, key, doc["v"]
 
 
 def apply_overrides(raw: dict, overrides: list[str]) -> dict:
@@ -376,6 +399,8 @@ def job_from_text(
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise JobError(f"{source}: invalid TOML ({e})") from None
+    except ValueError:  # an integer of thousands of digits
+        raise JobError(f"{source}: {_TOO_LONG}") from None
     raw = apply_overrides(raw, overrides or [])
     if seed is not None:
         raw["seed"] = seed

@@ -217,7 +217,8 @@ class Runner:
                 and status != "failed"
                 and status != "running"
             ):
-                self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
+                if not self.quiet:
+                    self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
                 return self._result(status, last.stop_reason, last.generation, 0.0)
             repair(self.out)
             ev = self.evaluator

@@ -12,6 +12,22 @@ def test_kernel_benchmark_figures():
     assert all(v > 0 for v in r["fast"].values())
 
 
+def test_the_reference_is_timed_on_16_designs_whatever_the_batches(monkeypatch):
+    """Its rate divides by 16 designs: with batches under 16 it must still run 16."""
+    import distga.model
+
+    seen = set()
+    plain = distga.model.reference_peaks
+
+    def counted(x, *args):
+        seen.add(tuple(x))
+        return plain(x, *args)
+
+    monkeypatch.setattr(distga.model, "reference_peaks", counted)
+    measure(batches=(1,), min_seconds=0.0, starts=False)
+    assert len(seen) == 16
+
+
 def test_overhead_figures_add_up():
     o = run_overhead(str(REPO / "jobs" / "paper-active.toml"), runs=1)
     assert 0 < o["analysis"] < o["loop"] and 0 < o["share"] < 1 and o["generations"] >= 2

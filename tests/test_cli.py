@@ -2,6 +2,7 @@
 
 import json
 import os
+import stat
 
 import h5py
 import numpy as np
@@ -169,6 +170,10 @@ def _catalogue(tmp_path):
     with h5py.File(newer, "r+") as f:
         f.attrs["format_version"] = 999
     out = str(tmp_path / "new.h5")
+    fifo = bad / "fifo.h5"
+    os.mkfifo(fifo)
+    dangling = bad / "dangling.h5"
+    dangling.symlink_to(bad / "nowhere.h5")
     return [
         (["run", str(bad / "nope.toml"), "--out", out], "not found"),
         (["run", str(bad), "--out", out], "cannot read"),
@@ -213,6 +218,28 @@ def _catalogue(tmp_path):
         (["run", job("j.toml", ""), "--out", str(bad / "j.toml"), "--overwrite"], "the job file"),
         (["resume", str(bad / "nope.h5")], "resume "),
         (["info", str(newer)], "format_version 999"),
+        (["run", ACTIVE, "--out", str(fifo), "--overwrite"], "not a regular file"),
+        (["run", ACTIVE, "--out", str(dangling)], "a link to a missing file"),
+        (["run", ACTIVE, "--out", "/proc/distga-x.h5"], "cannot write in folder /proc"),
+        (["run", ACTIVE, "--out", out, "--set", f"fitness.fmax={10**400}"], "fitness.fmax"),
+        (["run", job("d.toml", f"seed = {'9' * 5000}"), "--out", out], "4300 digits"),
+        (["run", ACTIVE, "--out", out, "--set", "ga.population=50\n[x]\ny=1"], "one TOML value"),
+        (["run", ACTIVE, "--out", out, "--set", "islands.count=1025"], "1..1024"),
+        (
+            ["run", job("l.toml", "[islands]\ncount = 2\ntopology = 'edges'\nedges = [[1, 1]]")]
+            + ["--out", out],
+            "leads an island to itself",
+        ),
+        (
+            ["run", job("u.toml", "[islands]\ncount = 2\ntopology = 'edges'")]
+            + ["--set", "islands.edges=[[0, 1], [1, 0], [0, 1]]", "--out", out],
+            "given 2 times",
+        ),
+        (
+            ["run", ACTIVE, "--out", str(tmp_path / "ok.h5"), "--resume"]
+            + ["--warm-cache", str(tmp_path / "ok.h5")],
+            "only for a new run",
+        ),
         (["frob"], "invalid choice: 'frob'"),
         (["run", ACTIVE, "--out", out, "--seed", "abc"], "'abc' is not an integer; allowed"),
     ], out
@@ -228,6 +255,7 @@ def test_bad_input_catalogue_one_rank(tmp_path, capsys):
         assert len(lines) == 1 and lines[0].startswith("distga: error:"), (argv, err)
         assert message in lines[0], (argv, lines[0])
         assert not os.path.exists(out), argv
+    assert stat.S_ISFIFO(os.stat(tmp_path / "bad" / "fifo.h5").st_mode)  # --overwrite kept it
 
 
 @pytest.mark.mpi
@@ -385,3 +413,14 @@ def test_a_bad_job_given_to_resume_under_mpiexec_is_one_line(tmp_path):
         r = run(["run", job, "--out", str(out), "--resume"], n=2, timeout=60)
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
         assert r.stderr.count("distga: error:") == 1, r.stderr
+
+
+def test_quiet_resume_of_a_finished_run_prints_nothing(tmp_path, capsys):
+    out = tmp_path / "f.h5"
+    assert main(["run", ACTIVE, "--out", str(out), *QUICK]) == 0
+    capsys.readouterr()
+    assert main(["resume", str(out), "--quiet"]) == 0
+    assert main(["run", ACTIVE, "--out", str(out), "--resume", *QUICK]) == 0
+    assert capsys.readouterr().out == ""
+    assert main(["resume", str(out)]) == 0
+    assert "already finished" in capsys.readouterr().out

@@ -212,7 +212,8 @@ class IslandRunner:
                 g = reader.generations
                 stop_reason = reader.attrs.get("stop_reason", "")
             if status not in ("running", "interrupted", "failed"):
-                self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
+                if not self.quiet:
+                    self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
                 return self._result(status, stop_reason, g, 0.0)
             repair(self.out)
             r = self.router

@@ -201,6 +201,8 @@ class RunWriter:
         overwrite: bool = False,
     ) -> None:
         self.path = Path(path)
+        if self.path.exists() and not self.path.is_file():
+            raise RunLogError(f"{self.path}: not a regular file (a folder, device, pipe or socket)")
         mode = "w" if overwrite else "w-"
         self.f = h5py.File(self.path, mode, libver="latest")
         try:
@@ -209,7 +211,8 @@ class RunWriter:
             )
         except BaseException:
             self.f.close()
-            self.path.unlink(missing_ok=True)  # no partial file left behind
+            if self.path.is_file():  # no partial file left behind (and nothing else removed)
+                self.path.unlink()
             raise
         self.generations = 0
 
@@ -617,6 +620,23 @@ class RunReader:
         """The migrations' RNG state right after ``generation`` (island runs)."""
         raw = self.f["migration_rng_state"][generation - 1]
         return json.loads(raw.rstrip(b"\0").decode())
+
+    def verify(self) -> None:
+        """Read everything a resume reads (every committed row, the best design, the
+        RNG states): ``RunLogError`` names a part that a damaged file cannot give."""
+        try:
+            for i in range(self.n_islands):
+                self.population(i)
+                if self.generations:
+                    self.rng_state(i, self.generations)
+            self.timing()
+            self.best()
+            self.migrations()
+            if self.n_islands > 1 and self.generations:
+                self.migration_rng_state(self.generations)
+            json.loads(self.attrs["names"])
+        except (KeyError, OSError, RuntimeError, ValueError, TypeError) as e:
+            raise RunLogError(f"{self.path}: a damaged run log ({type(e).__name__}: {e})") from None
 
     def rng_state(self, island: int, generation: int) -> dict:
         """The RNG state right after ``generation`` (1-based) of ``island``."""
