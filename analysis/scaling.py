@@ -67,10 +67,17 @@ def load(paths):
                 )
             pop = r.population(0)
             t = r.timing()
+            counts = sorted({int(c) for c in t.get("n_ranks", [r.attrs["n_ranks"]])})
+            if len(counts) > 1:
+                sys.exit(
+                    f"error: {p}: resumed on another number of ranks (its generations ran "
+                    f"on {', '.join(map(str, counts))}); give runs made on one rank count"
+                )
             rows.append(
                 {
                     "file": Path(p).name,
-                    "ranks": int(r.attrs["n_ranks"]),
+                    "ranks": counts[0],
+                    "population": int(pop["genomes"].shape[1]),
                     "seconds": float(pop["wall_time"].sum()),
                     "generations": r.generations,
                     "analyses": int(pop["new_analyses"].sum()),
@@ -111,12 +118,16 @@ def main(argv=None) -> int:
     rows = load(args.runs)
     out_dir(args.out)
     ranks = np.array([r["ranks"] for r in rows])
-    secs = np.array([r["seconds"] for r in rows])
     base = rows[0]
-    t1 = base["seconds"] * base["ranks"]  # work-equivalent single-rank time
-    speedup = t1 / secs
+    # throughput against the first run's: analyses a second, per rank of the first run. A
+    # fixed job (strong scaling) gives t1 / tn; a population scaled with the ranks (weak
+    # scaling) the scaled speedup n t1 / tn
+    rate = np.array([r["analyses"] / r["seconds"] for r in rows])
+    speedup = rate / rate[0] * base["ranks"]
     eff = speedup / ranks
-    s = amdahl_fit(ranks, secs)
+    weak = len({r["population"] for r in rows}) > 1
+    # Amdahl's fit on the time the first run's work would take at each speedup
+    s = amdahl_fit(ranks, base["seconds"] * base["ranks"] / speedup)
     t_msg = args.msg_seconds if args.msg_seconds is not None else measure_message_seconds()
     per_gen = base["analyses"] / base["generations"]
     t_a = float(base["busy"].sum() / max(base["designs"].sum(), 1))
@@ -137,7 +148,11 @@ def main(argv=None) -> int:
     g2 = grid[grid <= max(ranks.max(), 2) * 2]
     ax[0].plot(g2, amdahl_speedup(s, g2), ":", label=f"Amdahl, serial fraction {s:.3f}")
     ax[0].plot(g2, g2 * efficiency(fig_in, g2), "-.", label="master/worker model")
-    ax[0].set(xlabel="ranks", ylabel="speedup", title=args.title or "strong scaling")
+    ax[0].set(
+        xlabel="ranks",
+        ylabel="speedup",
+        title=args.title or ("weak scaling (population x ranks)" if weak else "strong scaling"),
+    )
     ax[0].legend(fontsize=8)
     ax[1].semilogx(grid, efficiency(fig_in, grid), "-.", label="model, 1 population")
     for k in (4, 16):
@@ -161,12 +176,16 @@ def main(argv=None) -> int:
     lines = [
         f"# Scaling: {args.title or rows[0]['file']}",
         "",
-        "| ranks | seconds | speedup | efficiency | busy s | comm s | idle s |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "weak scaling: the speedup is the scaled one, n t1 / tn, from the analyses a second"
+        if weak
+        else "strong scaling: the speedup is t1 / tn (from the analyses a second)",
+        "",
+        "| ranks | population | seconds | speedup | efficiency | busy s | comm s | idle s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r, sp, e in zip(rows, speedup, eff):
         lines.append(
-            f"| {r['ranks']} | {r['seconds']:.3f} | {sp:.2f} | {e:.2f} | "
+            f"| {r['ranks']} | {r['population']} | {r['seconds']:.3f} | {sp:.2f} | {e:.2f} | "
             f"{r['busy'].sum():.3f} | {r['comm'].sum():.4f} | {r['idle'].sum():.3f} |"
         )
     lines += [

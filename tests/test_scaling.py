@@ -1,9 +1,11 @@
 """The performance model, the scaling runner and its plots (tiny runs, 1 and 2 ranks)."""
 
 import json
+import shutil
 import subprocess
 import sys
 
+import h5py
 import numpy as np
 import pytest
 from mpi_util import REPO
@@ -100,3 +102,35 @@ def test_scaling_runner_and_plots(tmp_path):
     assert "| 1024 |" in md and "serial fraction" in md
     speedup = rows[0]["seconds"] / rows[1]["seconds"]
     assert f"{speedup:.2f}" in md
+
+
+@pytest.mark.mpi
+def test_weak_scaling_reads_the_scaled_speedup_and_mixed_rank_runs_are_refused(tmp_path):
+    out = tmp_path / "wk"
+    sweep = [sys.executable, str(REPO / "analysis" / "scaling_run.py")]
+    sweep += ["--job", str(REPO / "jobs" / "scaling-cost.toml"), "--ranks", "1", "2", "--weak"]
+    sweep += ["--out-dir", str(out), "--set", "problem.repeat=1", "--set", "ga.max_generations=3"]
+    sweep += ["--set", "ga.population=16"]
+    r = subprocess.run(sweep, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads((out / "weak-summary.json").read_text())
+    assert [x["population"] for x in rows] == [16, 32]
+    read = [sys.executable, str(REPO / "analysis" / "scaling.py")]
+    read += [str(out / "weak-n1.h5"), str(out / "weak-n2.h5"), "--msg-seconds", "2e-5"]
+    r = subprocess.run([*read, "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    md = (out / "scaling.md").read_text()
+    assert "weak scaling" in md and f"| 2 | 32 | {rows[1]['seconds']:.3f} | " in md
+    # the scaled speedup, as scaling_run.py gives it (the analyses a second, doubled work)
+    assert f"| {rows[1]['speedup']:.2f} | {rows[1]['efficiency']:.2f} |" in md
+    mixed = out / "mixed.h5"
+    shutil.copy(out / "weak-n2.h5", mixed)
+    with h5py.File(mixed, "r+") as f:
+        f["timing/n_ranks"][0] = 1  # as if resumed on another rank count
+    r = subprocess.run(
+        [*read[:2], str(mixed), "--out", str(out), "--msg-seconds", "2e-5"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode != 0 and "resumed on another number of ranks" in r.stderr
