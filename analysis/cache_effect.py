@@ -9,6 +9,7 @@ cache_effect.csv and cache_effect.png.
 
 import numpy as np
 from common import (
+    FINISHED,
     TABLE3_STATS,
     load_runs,
     markdown,
@@ -29,6 +30,9 @@ def main() -> None:
     args = parser(__doc__).parse_args()
     groups: dict[str, dict] = {}
     for run in load_runs(args.runs):
+        if run.status not in FINISHED:  # its history is cut short: no fair comparison
+            skip(run, f"not finished (status {run.status})")
+            continue
         scopes = groups.setdefault(run.job_key("cache"), {})
         if run.scope in scopes:  # one row a scope: a repeat of a run adds nothing
             skip(run, f"the same job, seed and scope as {scopes[run.scope].path}")

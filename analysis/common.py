@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from distga.config import Job, job_from_text
+from distga.config import Job, JobError, job_from_text
 from distga.model.params import ACTIVE_NAMES, LAMBDAS, PASSIVE_NAMES
 from distga.runlog import RunLogError, RunReader
 
@@ -146,20 +146,34 @@ class Run:
 
 
 def load_run(path, label: str | None = None) -> Run:
+    """A run log's committed generations; ``RunLogError`` for any file that is not a
+    readable run log (damaged, or a stored job this version cannot read)."""
     path = Path(path)
-    with RunReader(path) as r:
-        return Run(
-            path=path,
-            label=label or path.stem,
-            attrs=dict(r.attrs),
-            job=job_from_text(r.job, source=f"{path} (stored job)", stored=True),
-            names=r.names,
-            generations=r.generations,
-            n_islands=r.n_islands,
-            status=r.status,
-            pops=[r.population(i) for i in range(r.n_islands)],
-            best=r.best(),
-        )
+    try:
+        with RunReader(path) as r:
+            return _read_run(r, path, label)
+    except RunLogError:
+        raise
+    except (JobError, KeyError, OSError, RuntimeError, ValueError, TypeError) as e:
+        raise RunLogError(
+            f"{path}: cannot be read as a run log ({type(e).__name__}: {e})"
+        ) from None
+
+
+def _read_run(r: RunReader, path: Path, label: str | None) -> Run:
+    int(r.attrs["seed"])  # what the tables read later: missing is a damaged log
+    return Run(
+        path=path,
+        label=label or path.stem,
+        attrs=dict(r.attrs),
+        job=job_from_text(r.job, source=f"{path} (stored job)", stored=True),
+        names=r.names,
+        generations=r.generations,
+        n_islands=r.n_islands,
+        status=r.status,
+        pops=[r.population(i) for i in range(r.n_islands)],
+        best=r.best(),
+    )
 
 
 def unique_labels(paths: list[Path]) -> list[str]:
@@ -184,8 +198,12 @@ def load_runs(paths, skip_empty: bool = True) -> list[Run]:
     """Load run logs, labelled by ``unique_labels``; a run without a committed generation
     (killed before its first) is skipped with a note on stderr, and none left is an error."""
     paths = [Path(p) for p in paths]
-    runs = []
+    runs, seen = [], set()
     for p, label in zip(paths, unique_labels(paths)):
+        if p.resolve() in seen:
+            print(f"note: skipped {p}: given twice", file=sys.stderr)
+            continue
+        seen.add(p.resolve())
         try:
             run = load_run(p, label)
         except RunLogError as e:
@@ -237,10 +255,14 @@ def parser(doc: str, runs: bool = True) -> argparse.ArgumentParser:
 
 
 def out_dir(path: Path, label: str = "--out") -> Path:
-    """The output folder, made if missing; a file of that name is an error."""
+    """The output folder, made if missing; a file of that name, or a folder that cannot
+    be made, is a one-line error."""
     if path.exists() and not path.is_dir():
         sys.exit(f"error: {label} {path}: exists and is not a folder")
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        sys.exit(f"error: {label} {path}: cannot make the folder ({e.strerror})")
     return path
 
 

@@ -7,6 +7,8 @@ tables.md rounds to --digits significant digits; tables.csv (table, column, quan
 holds the run log's values at full precision.
 """
 
+import sys
+
 from common import (
     load_runs,
     markdown,
@@ -42,6 +44,8 @@ def main() -> None:
     for r in runs:
         if r.variant not in TITLES:
             skip(r, f"a {r.variant} problem, not the paper's suspension")
+    if not any(r.variant in TITLES for r in runs):
+        sys.exit("error: no run of the paper's suspension problem among the files given")
     out = out_dir(args.out)
     text, csv_rows = "", []
     for variant, names in (("active", ACTIVE_NAMES), ("passive", PASSIVE_NAMES)):

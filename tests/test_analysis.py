@@ -451,3 +451,41 @@ def test_the_mpi_launcher_is_found_beside_python_then_on_path(tmp_path, monkeypa
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
     assert mpiexec_command() is None
     assert mpiexec_command(on_path) == [on_path]
+
+
+def test_scripts_refuse_damaged_logs_twins_and_bad_output_folders_in_one_line(made, tmp_path):
+    import h5py
+
+    runs, _ = made
+    active = runs / "study" / "paper-active-seed1.h5"
+    for name, damage in (
+        ("names", lambda f: f.attrs.__delitem__("names")),
+        ("best", lambda f: f.__delitem__("best")),
+        ("job", lambda f: f.attrs.__setitem__("job", "[ga]\npopulation = 'x'")),
+    ):
+        bad = tmp_path / f"no-{name}.h5"
+        bad.write_bytes(active.read_bytes())
+        with h5py.File(bad, "r+") as f:
+            damage(f)
+        for s in ("convergence", "tables"):
+            p = script(s, bad, "--out", tmp_path / "o", check=False)
+            assert p.returncode != 0 and "Traceback" not in p.stderr, (name, s, p.stderr)
+            assert p.stderr.strip().startswith("error:") and len(p.stderr.splitlines()) == 1
+    # the same file twice is one run
+    script("study_summary", active, active, "--out", tmp_path / "s")
+    assert "): 1 runs (seeds 1-1)" in (tmp_path / "s" / "study.md").read_text()
+    p = script("convergence", active, "--out", active / "sub", check=False)
+    assert (
+        p.returncode != 0 and "cannot make the folder" in p.stderr and "Traceback" not in p.stderr
+    )
+    # nothing the tables can use: an error, not empty tables
+    analytic = _run(tmp_path / "an.h5", *TINY, "--set", 'problem.kind="analytic"')
+    p = script("tables", analytic, "--out", tmp_path / "t", check=False)
+    assert p.returncode != 0 and not (tmp_path / "t" / "tables.md").exists()
+    # an interrupted run is no case for the cache comparison
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(active.read_bytes())
+    with h5py.File(cut, "r+") as f:
+        f.attrs["status"] = "interrupted"
+    p = script("cache_effect", cut, active, "--out", tmp_path / "c")
+    assert "not finished" in p.stderr
