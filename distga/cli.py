@@ -265,6 +265,8 @@ def cmd_info(args) -> int:
         except RunLogError as e:
             print(f"distga: error: {e}", file=sys.stderr)
             code = EXIT_USAGE
+        except BrokenPipeError:  # output piped into `head`: not the file's fault
+            raise
         except (KeyError, OSError, RuntimeError, ValueError, TypeError) as e:
             kind = type(e).__name__
             print(f"distga: error: {path}: a damaged run log ({kind}: {e})", file=sys.stderr)

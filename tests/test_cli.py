@@ -343,6 +343,21 @@ def test_output_piped_into_head_ends_the_printing_not_the_run(tmp_path):
         assert r.status == "converged" and r.generations > 20
 
 
+def test_info_piped_into_head_is_no_error(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "i.h5"
+    assert main(["run", ACTIVE, "--out", str(out), *QUICK]) == 0
+    # more output than a pipe holds, so that it is still printing when the pipe closes
+    cmd = [sys.executable, "-m", "distga", "info", *[str(out)] * 400]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO)
+    p.stdout.readline()
+    p.stdout.close()  # what `head -1` does
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=60) == 0 and err == "", err
+
+
 def test_a_signal_while_the_program_starts_stops_the_run_after_generation_1(tmp_path):
     """The handlers go in before the heavy imports: SIGUSR1 sent as soon as the process
     catches it (before its log exists, while numpy, numba and the kernels load) stops

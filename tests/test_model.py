@@ -198,6 +198,21 @@ def test_problem_api_names_and_bounds():
         SuspensionProblem(variant="semi")
 
 
+def test_problem_arguments_and_the_description_round_trip():
+    from distga.problems import AnalyticProblem, make_problem
+
+    q = SuspensionProblem(bounds={"k1": (1000.0, 2000.0)}, repeat=np.int64(2))
+    back = make_problem(q.describe())  # the run log's ``problem`` attribute
+    assert np.array_equal(back.lower, q.lower) and np.array_equal(back.upper, q.upper)
+    assert back.repeat == 2 and "bounds" not in SuspensionProblem().describe()
+    assert AnalyticProblem(np.int64(3)).n_var == 3
+    for bad in ({"dt": True}, {"repeat": True}, {"bounds": {"k1": (1, 2, 3)}}):
+        with pytest.raises(ValueError):
+            SuspensionProblem(**bad)
+    with pytest.raises(ValueError, match="n_var"):
+        AnalyticProblem(True)
+
+
 def test_committed_block_module_is_what_the_generator_writes():
     from distga.model import _codegen
 

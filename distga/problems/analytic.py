@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._analytic_kernel import analytic_batch
-from .base import Evaluation, check_designs
+from .base import Evaluation, check_designs, is_integer
 
 MAX_VARIABLES = 1000
 MAX_WORK = 10**9  # about a second a design
@@ -28,10 +28,11 @@ class AnalyticProblem:
     lanes = 1  # designs are analysed one at a time: any chunk size costs the same per design
 
     def __init__(self, n_var: int = 8, work: int = 0) -> None:
-        if not (isinstance(n_var, int) and 1 <= n_var <= MAX_VARIABLES):
+        if not (is_integer(n_var) and 1 <= n_var <= MAX_VARIABLES):
             raise ValueError(f"n_var must be an integer in 1..{MAX_VARIABLES}; got {n_var!r}")
-        if not (isinstance(work, int) and 0 <= work <= MAX_WORK):
+        if not (is_integer(work) and 0 <= work <= MAX_WORK):
             raise ValueError(f"work must be an integer in 0..{MAX_WORK}; got {work!r}")
+        n_var, work = int(n_var), int(work)
         self.names = tuple(f"x{i + 1}" for i in range(n_var))
         self.lower = np.zeros(n_var)
         self.upper = np.full(n_var, 10.0)

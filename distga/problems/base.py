@@ -74,6 +74,18 @@ class Problem(Protocol):
     def evaluate(self, X: np.ndarray) -> Evaluation: ...
 
 
+def is_integer(v) -> bool:
+    """An integer (Python's or numpy's), not a bool."""
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def is_real(v) -> bool:
+    """A real number (Python's or numpy's), not a bool."""
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(
+        v, (bool, np.bool_)
+    )
+
+
 def check_designs(X: np.ndarray, names: Sequence[str], allow_negative: bool = False) -> np.ndarray:
     """Return ``X`` as a C-contiguous (n, n_var) float64 array, or raise ``ValueError``.
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..model import analyse_batch_on, params, road_table
 from ..model.kernels import LANES
-from .base import Evaluation, check_designs
+from .base import Evaluation, check_designs, is_integer, is_real
 
 VARIANTS = ("active", "passive")
 MAX_STEPS = 10**6  # RK4 steps of a horizon (the paper: 2000)
@@ -83,13 +83,15 @@ class SuspensionProblem:
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {', '.join(VARIANTS)}; got {variant!r}")
-        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        if not (is_real(dt) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive number of seconds; got {dt!r}")
-        if not (isinstance(t_end, (int, float)) and math.isfinite(t_end) and t_end > 0):
+        if not (is_real(t_end) and math.isfinite(t_end) and t_end > 0):
             raise ValueError(f"t_end must be a positive number of seconds; got {t_end!r}")
+        dt, t_end = float(dt), float(t_end)
         n_steps = steps_of(t_end, dt)
-        if not (isinstance(repeat, int) and 1 <= repeat <= MAX_REPEAT):
+        if not (is_integer(repeat) and 1 <= repeat <= MAX_REPEAT):
             raise ValueError(f"repeat must be an integer in 1..{MAX_REPEAT}; got {repeat!r}")
+        repeat = int(repeat)
         self.variant = variant
         self.dt = float(dt)
         self.t_end = float(t_end)
@@ -102,6 +104,8 @@ class SuspensionProblem:
                 raise ValueError(
                     f"bounds: unknown variable {name!r}; allowed: {', '.join(self.names)}"
                 )
+            if len(lu) != 2 or not all(is_real(v) for v in lu):
+                raise ValueError(f"bounds.{name}: need (lower, upper), two numbers; got {lu!r}")
             lo, hi = float(lu[0]), float(lu[1])
             if not (0 <= lo < hi and math.isfinite(hi)):
                 raise ValueError(
@@ -118,13 +122,21 @@ class SuspensionProblem:
 
     def describe(self) -> dict:
         """Plain-data description, stored in run logs."""
-        return {
+        out = {
             "problem": "suspension",
             "variant": self.variant,
             "dt": self.dt,
             "t_end": self.t_end,
             "repeat": self.repeat,
         }
+        custom = {
+            n: [float(lo), float(hi)]
+            for n, lo, hi in zip(self.names, self.lower, self.upper)
+            if (lo, hi) != tuple(params.TABLE1_BOUNDS[n])
+        }
+        if custom:  # make_problem(describe()) gives this problem back
+            out["bounds"] = custom
+        return out
 
     def full_designs(self, X: np.ndarray) -> np.ndarray:
         """(n, 8) kernel designs ``(k1, c1, k3, c3, cr, k4, c4, cf)`` from (n, n_var)."""
