@@ -154,7 +154,7 @@ def load_run(path, label: str | None = None) -> Run:
             return _read_run(r, path, label)
     except RunLogError:
         raise
-    except (JobError, KeyError, OSError, RuntimeError, ValueError, TypeError) as e:
+    except (JobError, LookupError, OSError, RuntimeError, ValueError, TypeError) as e:
         raise RunLogError(
             f"{path}: cannot be read as a run log ({type(e).__name__}: {e})"
         ) from None

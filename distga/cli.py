@@ -122,7 +122,11 @@ def _check_out(path: Path, resume: bool, overwrite: bool, label: str = "--out") 
     if path.is_dir():
         raise UsageError(f"{label} {path}: is a folder; give a file name")
     if path.is_symlink() and not path.exists():
-        raise UsageError(f"{label} {path}: is a link to a missing file ({os.readlink(path)})")
+        target = path.resolve()
+        if not overwrite or resume:
+            raise UsageError(f"{label} {path}: is a link to a missing file ({target})")
+        if not target.parent.is_dir():  # --overwrite makes the file it points to
+            raise UsageError(f"{label} {path}: links to {target}, in a missing folder")
     if path.exists() and not path.is_file():
         raise UsageError(f"{label} {path}: is not a regular file (a device, pipe or socket)")
     parent = path.parent if str(path.parent) else Path(".")
@@ -267,7 +271,7 @@ def cmd_info(args) -> int:
             code = EXIT_USAGE
         except BrokenPipeError:  # output piped into `head`: not the file's fault
             raise
-        except (KeyError, OSError, RuntimeError, ValueError, TypeError) as e:
+        except (LookupError, OSError, RuntimeError, ValueError, TypeError) as e:
             kind = type(e).__name__
             print(f"distga: error: {path}: a damaged run log ({kind}: {e})", file=sys.stderr)
             code = EXIT_USAGE

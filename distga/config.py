@@ -45,6 +45,9 @@ def _between(lo, hi, lo_open=False, hi_open=False):
 
 _POS = _between(0, math.inf, lo_open=True, hi_open=True)
 TOPOLOGIES = ("ring", "fully_connected", "random", "edges")
+# each island is some twenty datasets of the log: 1000 of them take the writer about 1.3 GB
+# and 40 s to make (10000, which earlier versions took, 13 GB)
+MAX_ISLANDS = 1024
 EMIGRANTS = ("best", "random")
 REPLACEMENTS = ("worst", "random", "if_better")
 ISLAND_CACHES = ("shared", "island")
@@ -105,9 +108,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         ),
     },
     "islands": {
-        # each island is some twenty datasets of the log: 1000 of them take the writer
-        # about 1.3 GB and 40 s to make
-        "count": Key(int, 1, "an integer in 1..1024", _between(1, 1024)),
+        # a new job may have at most MAX_ISLANDS (_cross_checks); stored ones, up to 10000
+        "count": Key(int, 1, f"an integer in 1..{MAX_ISLANDS}", _between(1, 10**4)),
         "migration_interval": Key(
             int, 5, "an integer in 1..1000000000 (generations)", _between(1, 10**9)
         ),
@@ -215,9 +217,10 @@ def _check_bounds(bounds: dict) -> dict:
     return out
 
 
-def validate(raw: dict, other_kind_keys: bool = False) -> Job:
-    """Check a parsed TOML document against ``SCHEMA``; fill defaults. ``other_kind_keys``:
-    allow ``[problem]`` keys that the job's kind of problem does not read."""
+def validate(raw: dict, stored: bool = False) -> Job:
+    """Check a parsed TOML document against ``SCHEMA``; fill defaults. ``stored``:
+    a run log's job, as an earlier version ran it: ``[problem]`` keys that the job's kind
+    does not read, and island limits added since, are let through."""
     values: dict[str, Any] = {}
     for k, v in raw.items():
         if k in TOP_LEVEL:
@@ -244,9 +247,9 @@ def validate(raw: dict, other_kind_keys: bool = False) -> Job:
                 out[k] = key.default
         values[section] = out
     values["problem"]["bounds"] = _check_bounds(values["problem"]["bounds"])
-    if not other_kind_keys:
+    if not stored:
         _check_kind_keys(values["problem"])
-    _cross_checks(values)
+    _cross_checks(values, new=not stored)
     return Job(values)
 
 
@@ -269,7 +272,9 @@ def _check_kind_keys(prob: dict) -> None:
                 )
 
 
-def _cross_checks(v: dict) -> None:
+def _cross_checks(v: dict, new: bool = True) -> None:
+    """The checks across keys; ``new``: also those a stored job (run by an earlier version,
+    which took it) is let through."""
     ga, prob, isl = v["ga"], v["problem"], v["islands"]
     if ga["elitism"] >= ga["population"]:
         raise JobError(
@@ -290,6 +295,11 @@ def _cross_checks(v: dict) -> None:
                     f"problem.bounds.{name}: unknown variable for the "
                     f"{prob['variant']} variant; allowed: {', '.join(names)}"
                 )
+    if new and isl["count"] > MAX_ISLANDS:
+        raise JobError(
+            f"islands.count: {isl['count']} is out of range; allowed: an integer in "
+            f"1..{MAX_ISLANDS}"
+        )
     if isl["migrants"] > ga["population"]:
         raise JobError(
             f"islands.migrants: {isl['migrants']} is out of range; allowed: "
@@ -312,9 +322,9 @@ def _cross_checks(v: dict) -> None:
                     f"islands.edges: each edge must be [source, target] with islands "
                     f"0..{isl['count'] - 1}; got {e!r}"
                 )
-            if e[0] == e[1]:
+            if new and e[0] == e[1]:
                 raise JobError(f"islands.edges: {e!r} leads an island to itself")
-            if edges.count(e) > 1:
+            if new and edges.count(e) > 1:
                 raise JobError(f"islands.edges: {e!r} is given {edges.count(e)} times")
     elif isl["edges"]:
         raise JobError('islands.edges: only used with islands.topology = "edges"')
@@ -404,7 +414,7 @@ def job_from_text(
     raw = apply_overrides(raw, overrides or [])
     if seed is not None:
         raw["seed"] = seed
-    return validate(raw, other_kind_keys=stored)
+    return validate(raw, stored=stored)
 
 
 def _toml_value(v: Any) -> str:

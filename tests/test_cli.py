@@ -439,3 +439,36 @@ def test_quiet_resume_of_a_finished_run_prints_nothing(tmp_path, capsys):
     assert capsys.readouterr().out == ""
     assert main(["resume", str(out)]) == 0
     assert "already finished" in capsys.readouterr().out
+
+
+def test_limits_added_since_do_not_lock_out_stored_jobs(tmp_path):
+    text = "[islands]\ncount = 2\ntopology = 'edges'\nedges = [[0, 1], [1, 0], [0, 1]]\n"
+    with pytest.raises(JobError, match="given 2 times"):
+        job_from_text(text)
+    assert job_from_text(text, stored=True).section("islands")["count"] == 2
+    big = "[islands]\ncount = 2000\n"
+    with pytest.raises(JobError, match="1..1024"):
+        job_from_text(big)
+    assert job_from_text(big, stored=True).section("islands")["count"] == 2000
+
+
+def test_overwrite_through_a_link_to_a_missing_file_makes_that_file(tmp_path):
+    link = tmp_path / "link.h5"
+    link.symlink_to(tmp_path / "target.h5")
+    assert main(["run", ACTIVE, "--out", str(link), "--overwrite", *QUICK]) == 0
+    assert (tmp_path / "target.h5").is_file() and link.is_symlink()
+
+
+def test_a_log_missing_migration_states_is_one_line_on_resume(tmp_path, capsys):
+    import h5py
+
+    out = tmp_path / "isl.h5"
+    job = str(REPO / "jobs" / "islands-ring.toml")
+    assert main(["run", job, "--out", str(out), *QUICK]) == 0
+    with h5py.File(out, "r+") as f:
+        f["migration_rng_state"].resize(2, axis=0)
+        f.attrs["status"] = "interrupted"
+    capsys.readouterr()
+    assert main(["resume", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "damaged run log" in err and len(err.strip().splitlines()) == 1

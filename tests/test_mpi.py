@@ -282,3 +282,23 @@ def test_info_under_mpiexec_prints_once(tmp_path):
     r = run(["info", str(out)], n=2, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("best f =") == 1
+
+
+def test_a_failed_batch_leaves_no_send_unmatched(tmp_path):
+    """A worker fails while large tasks for it are on their way: it takes and drops them
+    before its stop, and rank 0 lets them finish, so MPI finalises cleanly (no internal
+    error or 'pending references' from MPICH) and the job exits 1 with the fault."""
+    job = tmp_path / "big.toml"
+    job.write_text(
+        '[problem]\nkind = "analytic"\n[ga]\npopulation = 4000\nmax_generations = 4\n'
+        "[parallel]\nmin_parallel_seconds = 0\n"
+    )
+    r = run(
+        ["run", str(job), "--out", str(tmp_path / "b.h5"), "--quiet"],
+        n=2,
+        timeout=120,
+        env={"DISTGA_TEST_FAULT": "1:2"},
+    )
+    assert r.returncode == 1 and "injected test fault on rank 1" in r.stderr
+    for sign in ("Assertion", "pending", "Internal error"):
+        assert sign not in r.stdout + r.stderr, r.stdout + r.stderr

@@ -65,6 +65,7 @@ THREAD_SECONDS = 0.002
 THREAD_POLL_SECONDS = 2e-4  # how often the master looks for results meanwhile
 RELAXED_POLL_SECONDS = 1e-3  # ... while every worker holds a spare task
 LAST_POLL_SECONDS = 0.02  # ... when there is nothing left to hand out
+SENDS_SECONDS = 5.0  # at the close, the longest wait for tasks of a failed batch to go out
 
 
 class RemoteError(RuntimeError):
@@ -447,6 +448,14 @@ class MasterWorkerEvaluator:
         msg = np.array([float(exit_code)])
         for w in range(1, self.n_ranks):
             self.comm.Send(msg, dest=w, tag=TAG_STOP)
+        # tasks still in flight after a failed batch: a worker takes and drops them before
+        # its stop; let them finish (bounded: a dead worker never takes its own)
+        deadline = time.perf_counter() + SENDS_SECONDS
+        while self._sends and not MPI.Request.Testall(self._sends):
+            if time.perf_counter() > deadline:
+                break
+            time.sleep(1e-3)
+        self._sends.clear()
 
 
 def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) -> int:
@@ -484,12 +493,17 @@ def serve(problem: Problem, comm, fault: Callable[[int], None] | None = None) ->
         except Exception:
             text = traceback.format_exc()
             comm.Send(np.frombuffer(text.encode(), dtype=np.uint8), dest=0, tag=TAG_ERROR)
-            # wait (bounded) for the master's stop; it ends the job
+            # wait (bounded) for the master's stop; it ends the job. Tasks sent before it
+            # are taken and dropped, so that none of rank 0's sends is left unmatched
             deadline = time.perf_counter() + 30.0
-            if _poll(comm, 0, TAG_STOP, status, give_up=lambda d=deadline: time.perf_counter() > d):
-                buf = np.empty(1)
-                comm.Recv(buf, source=0, tag=TAG_STOP)
-                return int(buf[0]) or 1
+            while _poll(
+                comm, 0, MPI.ANY_TAG, status, give_up=lambda d=deadline: time.perf_counter() > d
+            ):
+                tag = status.Get_tag()
+                buf = np.empty(status.Get_count(MPI.DOUBLE))
+                comm.Recv(buf, source=0, tag=tag)
+                if tag == TAG_STOP:
+                    return int(buf[0]) or 1
             comm.Abort(1)
             return 1
         t0 = time.perf_counter()

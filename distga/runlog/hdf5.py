@@ -635,7 +635,7 @@ class RunReader:
             if self.n_islands > 1 and self.generations:
                 self.migration_rng_state(self.generations)
             json.loads(self.attrs["names"])
-        except (KeyError, OSError, RuntimeError, ValueError, TypeError) as e:
+        except (LookupError, OSError, RuntimeError, ValueError, TypeError) as e:
             raise RunLogError(f"{self.path}: a damaged run log ({type(e).__name__}: {e})") from None
 
     def rng_state(self, island: int, generation: int) -> dict:
