@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from distga.config import Job, JobError, job_from_text
+from distga.config import Job, job_from_text
 from distga.model.params import ACTIVE_NAMES, LAMBDAS, PASSIVE_NAMES
-from distga.runlog import RunLogError, RunReader
+from distga.runlog import DAMAGED, RunLogError, RunReader
 
 FINISHED = ("converged", "max_generations", "target_reached")
 
@@ -154,7 +154,7 @@ def load_run(path, label: str | None = None) -> Run:
             return _read_run(r, path, label)
     except RunLogError:
         raise
-    except (JobError, LookupError, OSError, RuntimeError, ValueError, TypeError) as e:
+    except DAMAGED as e:  # a JobError of the stored job too (a ValueError)
         raise RunLogError(
             f"{path}: cannot be read as a run log ({type(e).__name__}: {e})"
         ) from None

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from .config import TOP_LEVEL, JobError, job_from_text, load_job
 from .driver import EXIT_INTERRUPTED, Runner, summary_lines
-from .runlog import RunLogError, RunReader, writer_state
+from .runlog import DAMAGED, RunLogError, RunReader, writer_state
 from .stopflag import StopFlag, launcher_rank
 
 EXIT_USAGE = 2
@@ -271,7 +271,7 @@ def cmd_info(args) -> int:
             code = EXIT_USAGE
         except BrokenPipeError:  # output piped into `head`: not the file's fault
             raise
-        except (LookupError, OSError, RuntimeError, ValueError, TypeError) as e:
+        except DAMAGED as e:
             kind = type(e).__name__
             print(f"distga: error: {path}: a damaged run log ({kind}: {e})", file=sys.stderr)
             code = EXIT_USAGE

@@ -5,6 +5,7 @@ mechanism.
 """
 
 from .hdf5 import (
+    DAMAGED,
     FORMAT,
     FORMAT_VERSION,
     STATUSES,
@@ -17,6 +18,7 @@ from .hdf5 import (
 from .service import WriterProcess, writer_state
 
 __all__ = [
+    "DAMAGED",
     "FORMAT",
     "FORMAT_VERSION",
     "STATUSES",

@@ -129,6 +129,11 @@ class RunLogError(Exception):
     """A run log that cannot be used: missing, foreign, truncated or inconsistent."""
 
 
+# what h5py, json and the readers raise on a damaged log (a missing or short dataset or
+# attribute, bytes that do not decode): readers report them as a damaged run log
+DAMAGED = (LookupError, OSError, RuntimeError, ValueError, TypeError)
+
+
 class _Rows:
     """Fast row writes to a dataset whose first axis is the generation (low-level h5py).
 
@@ -635,7 +640,7 @@ class RunReader:
             if self.n_islands > 1 and self.generations:
                 self.migration_rng_state(self.generations)
             json.loads(self.attrs["names"])
-        except (LookupError, OSError, RuntimeError, ValueError, TypeError) as e:
+        except DAMAGED as e:
             raise RunLogError(f"{self.path}: a damaged run log ({type(e).__name__}: {e})") from None
 
     def rng_state(self, island: int, generation: int) -> dict:
