@@ -20,7 +20,14 @@ from pathlib import Path
 
 from .config import TOP_LEVEL, JobError, job_from_text, load_job
 from .driver import EXIT_INTERRUPTED, Runner, summary_lines
-from .runlog import DAMAGED, RunLogError, RunReader, writer_state
+from .runlog import (
+    DAMAGED,
+    STALE_SECONDS,
+    RunLogError,
+    RunReader,
+    recently_written,
+    writer_state,
+)
 from .stopflag import StopFlag, launcher_rank
 
 EXIT_USAGE = 2
@@ -119,6 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_out(path: Path, resume: bool, overwrite: bool, label: str = "--out") -> None:
+    try:
+        _check_out_path(path, resume, overwrite, label)
+    except OSError as e:  # a name too long for the file system, a folder we may not look in
+        raise UsageError(f"{label} {path}: {e.strerror or e}") from None
+
+
+def _check_out_path(path: Path, resume: bool, overwrite: bool, label: str) -> None:
     if path.is_dir():
         raise UsageError(f"{label} {path}: is a folder; give a file name")
     if path.is_symlink() and not path.exists():
@@ -143,11 +157,13 @@ def _check_out(path: Path, resume: bool, overwrite: bool, label: str = "--out") 
     if resume:
         if not path.exists():
             raise UsageError(f"{label} {path}: no run log to resume")
-        return
-    if path.exists() and not overwrite:
+    elif path.exists() and not overwrite:
         raise UsageError(
             f"--out {path}: file exists; use --resume to continue it or --overwrite to replace it"
         )
+    if path.exists() and not os.access(path, os.W_OK):
+        doing = "resumed" if resume else "overwritten"
+        raise UsageError(f"{label} {path}: is read-only, so it cannot be {doing}")
 
 
 def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int | None):
@@ -235,47 +251,63 @@ def cmd_info(args) -> int:
     code = 0
     for path in args.run:
         try:
-            with RunReader(path) as r:
-                import json
-
-                names = json.loads(r.attrs["names"])
-                analyses = (
-                    int(r.dataset(0, "new_analyses").sum())
-                    if r.n_islands == 1
-                    else sum(int(r.dataset(i, "new_analyses").sum()) for i in range(r.n_islands))
-                )
-                wall = float(r.dataset(0, "wall_time").sum())
-                status = r.status
-                if status == "running":
-                    state = writer_state(str(r.attrs.get("writer", "")))
-                    if state == "gone":
-                        status = "running (no writer: killed? resume it)"
-                    elif state == "elsewhere":
-                        status = f"running (written on {r.attrs['writer'].rpartition(':')[0]})"
-                print(
-                    f"{path}: seed {r.attrs['seed']}, {r.attrs['n_ranks']} rank(s), "
-                    f"{r.n_islands} population(s), MPI {r.attrs.get('mpi_library', '?')}"
-                )
-                for line in summary_lines(
-                    names,
-                    r.best(),
-                    status,
-                    r.attrs.get("stop_reason", ""),
-                    r.generations,
-                    analyses,
-                    wall,
-                ):
-                    print(line)
+            lines = _info_lines(path)
         except RunLogError as e:
             print(f"distga: error: {e}", file=sys.stderr)
             code = EXIT_USAGE
-        except BrokenPipeError:  # output piped into `head`: not the file's fault
-            raise
+            continue
         except DAMAGED as e:
             kind = type(e).__name__
             print(f"distga: error: {path}: a damaged run log ({kind}: {e})", file=sys.stderr)
             code = EXIT_USAGE
+            continue
+        try:  # an error here is the output's, not the file's
+            for line in lines:
+                print(line)
+            sys.stdout.flush()
+        except BrokenPipeError:  # piped into `head`: ends quietly (main)
+            raise
+        except OSError as e:  # a full device
+            print(f"distga: error: cannot write the output ({e.strerror or e})", file=sys.stderr)
+            return 1
     return code
+
+
+def _info_lines(path) -> list[str]:
+    """``distga info``'s lines for the run log at ``path``."""
+    import json
+
+    with RunReader(path) as r:
+        names = json.loads(r.attrs["names"])
+        analyses = (
+            int(r.dataset(0, "new_analyses").sum())
+            if r.n_islands == 1
+            else sum(int(r.dataset(i, "new_analyses").sum()) for i in range(r.n_islands))
+        )
+        wall = float(r.dataset(0, "wall_time").sum())
+        status = r.status
+        if status == "running":
+            state = writer_state(str(r.attrs.get("writer", "")))
+            if state == "gone":
+                status = "running (no writer: killed? resume it)"
+            elif state == "elsewhere":
+                status = f"running (written on {r.attrs['writer'].rpartition(':')[0]})"
+        head = (
+            f"{path}: seed {r.attrs['seed']}, {r.attrs['n_ranks']} rank(s), "
+            f"{r.n_islands} population(s), MPI {r.attrs.get('mpi_library', '?')}"
+        )
+        return [
+            head,
+            *summary_lines(
+                names,
+                r.best(),
+                status,
+                r.attrs.get("stop_reason", ""),
+                r.generations,
+                analyses,
+                wall,
+            ),
+        ]
 
 
 def _wait_for_writer(path: Path, doing: str = "resumed", label: str = "--out") -> None:
@@ -284,8 +316,12 @@ def _wait_for_writer(path: Path, doing: str = "resumed", label: str = "--out") -
     try:
         with RunReader(path) as r:
             identity = str(r.attrs.get("writer", ""))
+            status = r.status
     except RunLogError:
         return  # not a run log (resume reports what is wrong with it; overwrite may go on)
+    if status == "running" and writer_state(identity) == "elsewhere":
+        _wait_for_remote_writer(path, identity, doing, label)
+        return
     deadline = time.monotonic() + WRITER_WAIT_SECONDS
     while writer_state(identity) == "alive":
         if time.monotonic() > deadline:
@@ -294,6 +330,22 @@ def _wait_for_writer(path: Path, doing: str = "resumed", label: str = "--out") -
                 f"a run in progress cannot be {doing}"
             )
         time.sleep(0.05)
+
+
+def _wait_for_remote_writer(path: Path, identity: str, doing: str, label: str) -> None:
+    """A log still marked running by a writer on another host: go on once it has not
+    changed for ``STALE_SECONDS`` (that host died, or its run was killed), and refuse
+    one that keeps changing (a live writer touches it every ``HEARTBEAT_SECONDS``)."""
+    host = identity.rpartition(":")[0]
+    deadline = time.monotonic() + STALE_SECONDS + WRITER_WAIT_SECONDS
+    while (age := recently_written(path)) is not None:
+        if time.monotonic() > deadline:
+            raise UsageError(
+                f"{label} {path}: its writer on {host} changed it {age:.0f} s ago; a run in "
+                f"progress there cannot be {doing} (a dead one can, {STALE_SECONDS:.0f} s "
+                "after its last change)"
+            )
+        time.sleep(0.5)
 
 
 def _silence_stdout() -> None:
@@ -306,7 +358,7 @@ def say(line: str) -> None:
     printing, not the run: the run goes on quietly to its end and its log."""
     try:
         print(line, flush=True)
-    except BrokenPipeError:
+    except OSError:  # a closed pipe, a full device (/dev/full): the output only
         _silence_stdout()
 
 

@@ -387,7 +387,7 @@ def load_job(path: str | Path, overrides: list[str] | None = None, seed: int | N
     """Read, override and validate a job file."""
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_bytes().decode("utf-8")  # TOML is UTF-8, whatever the locale says
     except FileNotFoundError:
         raise JobError(f"{p}: job file not found") from None
     except (OSError, UnicodeDecodeError) as e:

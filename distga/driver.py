@@ -233,15 +233,15 @@ class Runner:
         else:
             self.prefill_cache()
             self._create_log(writer, compile_seconds)
-        if not self.quiet:
-            self.print(
-                f"compile/load {compile_seconds:.2f} s on {self.evaluator.n_ranks} "
-                f"rank(s); writing {self.out}"
-            )
         status, reason = "failed", ""
         t_run = time.perf_counter()
         gen = last
-        try:
+        try:  # from here on, whatever goes wrong is the log's status
+            if not self.quiet:
+                self.print(
+                    f"compile/load {compile_seconds:.2f} s on {self.evaluator.n_ranks} "
+                    f"rank(s); writing {self.out}"
+                )
             self.evaluator.take_timing()
             stream = evolve(
                 self.config, self.encoding, self.cached, rng, self.fitness_config, last=last
@@ -269,7 +269,7 @@ class Runner:
             status, reason = "interrupted", "keyboard interrupt"
             raise
         except BaseException as exc:
-            status, reason = "failed", f"{type(exc).__name__}: {exc}"[:500]
+            status, reason = "failed", failure_reason(exc)
             raise
         finally:
             if not writer.closed:  # a writer that died has raised why; nothing to tell it
@@ -469,6 +469,16 @@ def improved_best(gen: Generation, best: dict | None, island: int) -> dict | Non
 def best_candidate(gen: Generation) -> int:
     """The generation's best design: the fittest feasible one, else the fittest."""
     return gen.best_feasible_index if gen.best_feasible_index >= 0 else gen.best_index
+
+
+def failure_reason(exc: BaseException, limit: int = 500) -> str:
+    """The log's ``stop_reason`` for a run that failed with ``exc``: its type and message,
+    a message of several lines (a traceback from another rank or the writer) as its first
+    and last lines, where the error itself is named."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    text = " ... ".join(lines if len(lines) <= 2 else [lines[0], lines[-1]])
+    text = f"{type(exc).__name__}: {text}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _status_of(stop_reason: str) -> str:

@@ -37,6 +37,7 @@ from ..driver import (
     _resumed_attrs,
     _rng_json,
     _status_of,
+    failure_reason,
     has_generations,
     prefill,
     record_population,
@@ -231,15 +232,15 @@ class IslandRunner:
         else:
             prefill(self.caches, self.job, self.warm_logs)
             self._create_log(writer, compile_seconds)
-        if not self.quiet:
-            self.print(
-                f"compile/load {compile_seconds:.2f} s; {self.k} islands on "
-                f"{self.router.n_ranks} rank(s) {self.router.island_ranks}; "
-                f"writing {self.out}"
-            )
         status, reason = "failed", ""
         t_run = time.perf_counter()
-        try:
+        try:  # from here on, whatever goes wrong is the log's status
+            if not self.quiet:
+                self.print(
+                    f"compile/load {compile_seconds:.2f} s; {self.k} islands on "
+                    f"{self.router.n_ranks} rank(s) {self.router.island_ranks}; "
+                    f"writing {self.out}"
+                )
             while True:
                 t0 = time.perf_counter()
                 g += 1
@@ -305,7 +306,7 @@ class IslandRunner:
                     status, reason = "interrupted", "signal"
                     break
         except BaseException as exc:
-            status, reason = "failed", f"{type(exc).__name__}: {exc}"[:500]
+            status, reason = "failed", failure_reason(exc)
             raise
         finally:
             if not writer.closed:  # a writer that died has raised why; nothing to tell it

@@ -15,7 +15,7 @@ from .hdf5 import (
     library_versions,
     repair,
 )
-from .service import WriterProcess, writer_state
+from .service import STALE_SECONDS, WriterProcess, recently_written, writer_state
 
 __all__ = [
     "DAMAGED",
@@ -27,6 +27,8 @@ __all__ = [
     "RunWriter",
     "library_versions",
     "repair",
+    "STALE_SECONDS",
     "WriterProcess",
+    "recently_written",
     "writer_state",
 ]

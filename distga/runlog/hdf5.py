@@ -19,7 +19,9 @@ Layout (``format`` = "distga-run")::
     /migrations            (M,) table: generation, source, target, genome, objective
 
 File safety. The file is created with ``libver="latest"``, every dataset made
-up front, then switched to SWMR (single writer, multiple readers) mode. After
+up front, then switched to SWMR (single writer, multiple readers) mode, all under
+a temporary name beside it (``.NAME.XXXXXXXX.creating``) that is then renamed to
+the log's: the log appears complete or not at all. After
 a generation is appended, every dataset is flushed and only then the root
 ``generations`` attribute is bumped and the file flushed again: SWMR orders the
 writes so that the file on disk is consistent at every moment, and readers
@@ -31,8 +33,11 @@ the committed generations into a fresh file and renames it over the old one.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import secrets
+import stat
 import struct
 import time
 from pathlib import Path
@@ -208,16 +213,27 @@ class RunWriter:
         self.path = Path(path)
         if self.path.exists() and not self.path.is_file():
             raise RunLogError(f"{self.path}: not a regular file (a folder, device, pipe or socket)")
-        mode = "w" if overwrite else "w-"
-        self.f = h5py.File(self.path, mode, libver="latest")
+        if not overwrite and self.path.exists():
+            raise FileExistsError(errno.EEXIST, "the run log exists", str(self.path))
+        # made complete under a temporary name, then put in place: a process killed while it
+        # makes the datasets (about 1 s for 200 islands) leaves no half-made log behind
+        final = Path(os.path.realpath(self.path))  # through a link, its target, as "w" did
+        tmp = _new_sibling(final, ".creating")
+        shapes = (n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks)
         try:
-            self._create(
-                attrs, n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks
-            )
+            self.f = h5py.File(tmp, "w", libver="latest")
+            try:
+                self._create(attrs, *shapes)
+                _put_in_place(tmp, final, overwrite)
+            except BaseException:
+                try:
+                    self.f.close()
+                except Exception:  # a full disk can fail the close too; keep the first error
+                    pass
+                raise
         except BaseException:
-            self.f.close()
-            if self.path.is_file():  # no partial file left behind (and nothing else removed)
-                self.path.unlink()
+            if os.path.isfile(tmp):  # nothing half-made left (and nothing else removed)
+                os.unlink(tmp)
             raise
         self.generations = 0
 
@@ -506,12 +522,45 @@ class RunWriter:
                 self.f.close()
 
 
+def _new_sibling(path: Path, suffix: str) -> str:
+    """A new empty file ``.NAME.XXXXXXXX<suffix>`` beside ``path``, with the permissions a
+    file made there gets (the umask's, where ``mkstemp`` would give 0600)."""
+    while True:
+        # the log's name cut short, so that a long one (up to 255 bytes) still leaves room
+        name = os.path.join(path.parent, f".{path.name[:64]}.{secrets.token_hex(4)}{suffix}")
+        try:
+            os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return name
+        except FileExistsError:
+            continue
+
+
+def _put_in_place(tmp: str, final: Path, overwrite: bool) -> None:
+    """Rename the made log ``tmp`` to ``final``; without ``overwrite`` only if ``final``
+    does not exist (a hard link, which fails if it does, then the name dropped)."""
+    if overwrite:
+        os.replace(tmp, final)
+        return
+    try:
+        os.link(tmp, final)
+    except FileExistsError:
+        raise FileExistsError(errno.EEXIST, "the run log exists", str(final)) from None
+    except OSError:  # a file system without hard links: check, then rename
+        if final.exists():
+            raise FileExistsError(errno.EEXIST, "the run log exists", str(final)) from None
+        os.replace(tmp, final)
+        return
+    os.unlink(tmp)
+
+
 def _open_read(path) -> h5py.File:
     p = Path(path)
     if not p.exists():
         raise RunLogError(f"{p}: no such file")
     if p.is_dir():
         raise RunLogError(f"{p}: is a folder, not a run log")
+    if not os.access(p, os.R_OK):
+        raise RunLogError(f"{p}: cannot be read (permission denied)")
     if not h5py.is_hdf5(p):
         raise RunLogError(f"{p}: not an HDF5 file (or truncated)")
     try:  # a plain open checks the file's end; a SWMR open would not (and may hang)
@@ -662,10 +711,46 @@ def repair(path: str | os.PathLike) -> int:
 
     Needed before appending to a file whose writer was killed (its superblock
     still says "open for writing"). Writes a sibling temporary file and renames
-    it over the original; returns the number of generations kept.
+    it over the original (through a link, over the file it points to; with the
+    original's permissions); returns the number of generations kept. A log that
+    its writer closed, cut to its committed generations, is left as it is.
     """
-    path = Path(path)
-    tmp = path.with_name(path.name + ".repair.tmp")
+    path = Path(os.path.realpath(path))
+    if _closed_clean(path):
+        with RunReader(path) as r:
+            return r.generations
+    tmp = _new_sibling(path, ".repair")
+    try:
+        n = _copy_committed(path, tmp)
+        os.chmod(tmp, stat.S_IMODE(os.stat(path).st_mode))
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.isfile(tmp):  # a full disk: nothing half-written left beside the log
+            os.unlink(tmp)
+        raise
+    return n
+
+
+def _closed_clean(path: Path) -> bool:
+    """Whether the log at ``path`` was closed by its writer (a plain open refuses a file
+    still marked open for writing) with every row past its commit marker cut away."""
+    try:
+        f = h5py.File(path, "r", locking=False)
+    except OSError:
+        return False
+    with f:
+        n = int(f.attrs["generations"])
+        groups = [f[f"populations/{i}"] for i in range(int(f.attrs.get("n_islands", 1)))]
+        lengths = [ds.shape[0] for g in [*groups, f["timing"]] for ds in g.values()]
+        if "migration_rng_state" in f:
+            lengths.append(f["migration_rng_state"].shape[0])
+        m = f["migrations"]
+        return set(lengths) <= {n} and (m.shape[0] == 0 or int(m["generation"].max()) <= n)
+
+
+def _copy_committed(path: Path, tmp: str) -> int:
+    """Copy the log at ``path`` into the new file ``tmp``, cut to its committed
+    generations; their number."""
     with RunReader(path) as r:
         n = r.generations
         with h5py.File(tmp, "w", libver="latest") as out:
@@ -683,5 +768,4 @@ def repair(path: str | os.PathLike) -> int:
                 out["migration_rng_state"].resize(n, axis=0)
             m = out["migrations"]
             m.resize(int((m[()]["generation"] <= n).sum()), axis=0)
-    os.replace(tmp, path)
     return n

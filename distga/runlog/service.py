@@ -76,6 +76,10 @@ _OK = b"ok"  # the answer to a message that went well; otherwise the pickled tra
 _IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
 NICENESS = 5  # the writer yields the cores to busy ranks; it needs about 2 % of one
 POSTMORTEM_SECONDS = 30  # the child's limit for closing a file whose feeder died
+# a writer waiting for its next generation touches its log this often, so that a process on
+# another host (which cannot look the writer up) sees the run alive (``recently_written``)
+HEARTBEAT_SECONDS = 5.0
+STALE_SECONDS = 30.0  # a running log unchanged this long has no live writer anywhere
 # rank 0 goes on while the writer is behind by at most LAG messages, none of them sent
 # more than LAG_SECONDS ago; beyond that it waits (a run whose processes are all killed
 # at once, the writer too, loses at most those)
@@ -188,6 +192,25 @@ def writer_identity() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
+def recently_written(path) -> float | None:
+    """Seconds since the log at ``path`` last changed, if fewer than ``STALE_SECONDS``
+    (a live writer changes it at every generation and every ``HEARTBEAT_SECONDS``); else
+    None. The file is opened first: on NFS an open fetches the attributes afresh."""
+    try:
+        os.close(os.open(path, os.O_RDONLY))
+        age = time.time() - os.stat(path).st_mtime
+    except OSError:
+        return None
+    return max(age, 0.0) if age < STALE_SECONDS else None
+
+
+def _heartbeat(path) -> None:
+    try:
+        os.utime(path)
+    except OSError:  # the log gone or read-only: the next write says so
+        pass
+
+
 def writer_state(identity: str) -> str:
     """``alive``, ``gone`` or ``elsewhere`` (another host) for a ``writer`` attribute."""
     host, _, pid = identity.rpartition(":")
@@ -200,6 +223,39 @@ def writer_state(identity: str) -> str:
             return "alive" if b"distga.runlog" in fh.read() else "gone"
     except OSError:
         return "gone"
+
+
+def _above_stdio(fd: int) -> int:
+    """``fd``, moved above 0-2 where it took the number of a closed standard input, output
+    or error (a run started from cron, or with ``<&- >&-``): the child's would replace it."""
+    if fd > 2:
+        return fd
+    import fcntl
+
+    moved = fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 3)
+    os.close(fd)
+    return moved
+
+
+# the writer child's program: the service of this very copy of distga, loaded from its
+# folder, whatever the child's path would find first (another checkout in the working
+# folder, an editable install, a copy rank 0 put on sys.path itself)
+_CHILD = """
+import importlib.util, os, runpy, sys
+package = sys.argv.pop(1)
+spec = importlib.util.spec_from_file_location(
+    "distga", os.path.join(package, "__init__.py"), submodule_search_locations=[package]
+)
+sys.modules["distga"] = module = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(module)
+runpy.run_module("distga.runlog", run_name="__main__", alter_sys=True)
+"""
+
+
+def _child_command(rfd: int, wfd: int) -> list[str]:
+    package = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    flags = ["-I"] if sys.flags.isolated else []
+    return [sys.executable, *flags, "-c", _CHILD, package, str(rfd), str(wfd)]
 
 
 _exiting: list[subprocess.Popen] = []  # closed writers, reaped at the next start or at exit
@@ -232,12 +288,12 @@ class WriterProcess:
 
     def __init__(self) -> None:
         _reap()
-        to_child, self._out = os.pipe()
+        to_child, self._out = (_above_stdio(fd) for fd in os.pipe())
         _widen(self._out)
-        self._in, from_child = os.pipe()
+        self._in, from_child = (_above_stdio(fd) for fd in os.pipe())
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "distga.runlog", str(to_child), str(from_child)],
+                _child_command(to_child, from_child),
                 pass_fds=(to_child, from_child),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
@@ -481,6 +537,8 @@ def _serve(rfd: int, wfd: int) -> int:
     ended = False  # the feeding process died without closing
     answering = True  # until rank 0 is found gone
     while not ended:
+        while writer is not None and not select.select([rfd], [], [], HEARTBEAT_SECONDS)[0]:
+            _heartbeat(writer.path)
         frame = _read_frame(rfd)
         if frame is None:
             break
