@@ -25,7 +25,7 @@ from .runlog import (
     STALE_SECONDS,
     RunLogError,
     RunReader,
-    recently_written,
+    changed_at,
     writer_state,
 )
 from .stopflag import StopFlag, launcher_rank
@@ -130,6 +130,8 @@ def _check_out(path: Path, resume: bool, overwrite: bool, label: str = "--out") 
         _check_out_path(path, resume, overwrite, label)
     except OSError as e:  # a name too long for the file system, a folder we may not look in
         raise UsageError(f"{label} {path}: {e.strerror or e}") from None
+    except RuntimeError as e:  # a link to itself (Path.resolve on Python 3.11)
+        raise UsageError(f"{label} {path}: {e}") from None
 
 
 def _check_out_path(path: Path, resume: bool, overwrite: bool, label: str) -> None:
@@ -146,6 +148,7 @@ def _check_out_path(path: Path, resume: bool, overwrite: bool, label: str) -> No
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise UsageError(f"{label} {path}: folder {parent} does not exist")
+    parent = Path(os.path.realpath(path)).parent  # the log is made beside a link's target
     try:  # a log is made (or, on resume, repaired) beside it: root passes os.access
         fd, probe = tempfile.mkstemp(dir=parent, prefix=".distga-probe-")
         os.close(fd)
@@ -161,9 +164,8 @@ def _check_out_path(path: Path, resume: bool, overwrite: bool, label: str) -> No
         raise UsageError(
             f"--out {path}: file exists; use --resume to continue it or --overwrite to replace it"
         )
-    if path.exists() and not os.access(path, os.W_OK):
-        doing = "resumed" if resume else "overwritten"
-        raise UsageError(f"{label} {path}: is read-only, so it cannot be {doing}")
+    if overwrite and not resume and path.exists() and not os.access(path, os.W_OK):
+        raise UsageError(f"{label} {path}: is read-only, so it cannot be overwritten")
 
 
 def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int | None):
@@ -171,8 +173,11 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
         with RunReader(out) as r:
             stored = r.job
             r.verify()  # a damaged file: one line now, not a traceback after the warm-up
+            unfinished = r.status in ("running", "interrupted", "failed")
     except RunLogError as e:
         raise UsageError(f"--resume: {e}") from None
+    if unfinished and not os.access(out, os.W_OK):  # a finished one needs no writing
+        raise UsageError(f"--resume {out}: is read-only, so it cannot be resumed")
     asking = job_path is not None or overrides or seed is not None
     try:
         job = job_from_text(stored, source=f"{out} (stored job)", stored=True)
@@ -333,19 +338,23 @@ def _wait_for_writer(path: Path, doing: str = "resumed", label: str = "--out") -
 
 
 def _wait_for_remote_writer(path: Path, identity: str, doing: str, label: str) -> None:
-    """A log still marked running by a writer on another host: go on once it has not
-    changed for ``STALE_SECONDS`` (that host died, or its run was killed), and refuse
-    one that keeps changing (a live writer touches it every ``HEARTBEAT_SECONDS``)."""
-    host = identity.rpartition(":")[0]
-    deadline = time.monotonic() + STALE_SECONDS + WRITER_WAIT_SECONDS
-    while (age := recently_written(path)) is not None:
-        if time.monotonic() > deadline:
+    """A log still marked running by a writer on another host, which cannot be looked up:
+    a live writer changes it at least every ``HEARTBEAT_SECONDS``, so go on once it has
+    not changed for ``STALE_SECONDS`` (that host died, or its run was killed), and refuse
+    one that changes. Changes are watched, not compared with this host's clock (which
+    may differ from the file server's), but for a log unchanged for over twice as long."""
+    first = changed_at(path)
+    if first is None or time.time() - first > 2 * STALE_SECONDS:
+        return
+    deadline = time.monotonic() + STALE_SECONDS
+    while time.monotonic() < deadline:
+        time.sleep(0.25)
+        if changed_at(path) != first:
             raise UsageError(
-                f"{label} {path}: its writer on {host} changed it {age:.0f} s ago; a run in "
-                f"progress there cannot be {doing} (a dead one can, {STALE_SECONDS:.0f} s "
-                "after its last change)"
+                f"{label} {path}: its writer on {identity.rpartition(':')[0]} is still "
+                f"changing it; a run in progress there cannot be {doing} (a killed one "
+                f"can: its log stops changing, which is waited for {STALE_SECONDS:.0f} s)"
             )
-        time.sleep(0.5)
 
 
 def _silence_stdout() -> None:

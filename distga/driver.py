@@ -9,6 +9,7 @@ when ``stop_requested()`` turns true (the CLI's signal handlers set it).
 from __future__ import annotations
 
 import json
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -223,7 +224,6 @@ class Runner:
             repair(self.out)
             ev = self.evaluator
             writer.reopen(self.out, _resumed_attrs(ev.n_ranks, ev.library), ev.n_ranks)
-            writer.set_status("running")
             if last.stop_reason is not None:  # it had finished but was not marked so
                 writer.set_status(_status_of(last.stop_reason), last.stop_reason)
                 writer.close()
@@ -471,14 +471,23 @@ def best_candidate(gen: Generation) -> int:
     return gen.best_feasible_index if gen.best_feasible_index >= 0 else gen.best_index
 
 
+_EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt)\b")
+
+
 def failure_reason(exc: BaseException, limit: int = 500) -> str:
-    """The log's ``stop_reason`` for a run that failed with ``exc``: its type and message,
-    a message of several lines (a traceback from another rank or the writer) as its first
-    and last lines, where the error itself is named."""
+    """The log's ``stop_reason`` for a run that failed with ``exc``: its type and message;
+    of a message of several lines (a traceback from another rank or the writer), the
+    first line and the error it ends with (from the last line that names an exception on:
+    h5py's messages span lines), the middle cut where it is too long."""
     lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    text = " ... ".join(lines if len(lines) <= 2 else [lines[0], lines[-1]])
-    text = f"{type(exc).__name__}: {text}"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    if len(lines) > 2:
+        last = max((i for i, line in enumerate(lines) if _EXCEPTION_LINE.match(line)), default=0)
+        lines = [lines[0], " ".join(lines[max(last, 1) :])]
+    text = f"{type(exc).__name__}: " + " ... ".join(lines)
+    if len(text) > limit:
+        keep = (limit - 5) // 2
+        text = text[:keep] + " ... " + text[-(limit - 5 - keep) :]
+    return text
 
 
 def _status_of(stop_reason: str) -> str:

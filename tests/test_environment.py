@@ -76,22 +76,35 @@ def test_a_job_file_is_read_as_utf8_in_any_locale(tmp_path):
 
 
 def test_numba_gets_a_cache_folder_where_it_would_find_none(monkeypatch, tmp_path):
-    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "")  # unset for the code, put back after
     monkeypatch.delitem(sys.modules, "numba")
     monkeypatch.setattr(_numba_cache.tempfile, "gettempdir", lambda: str(tmp_path))
     writable = {"tree": False, "user": False}
 
-    def usable(folder):
-        return writable["tree" if folder.endswith("__pycache__") else "user"]
+    real_usable = _numba_cache._usable
+
+    def usable(folder):  # numba's two places as the test says, any other one as it is
+        if os.path.basename(folder) in ("__pycache__", "numba"):
+            return writable["tree" if folder.endswith("__pycache__") else "user"]
+        return real_usable(folder)
 
     monkeypatch.setattr(_numba_cache, "_usable", usable)
     _numba_cache.ensure_cache_dir()
-    assert os.environ["NUMBA_CACHE_DIR"].startswith(str(tmp_path / "distga-numba-"))
+    mine = tmp_path / f"distga-numba-{os.getuid()}"
+    assert os.environ["NUMBA_CACHE_DIR"] == str(mine)
+    assert stat.S_IMODE(os.stat(mine).st_mode) == 0o700
+    os.chmod(mine, 0o777)  # as if another user had made it for us: not taken
+    os.environ["NUMBA_CACHE_DIR"] = ""
+    _numba_cache.ensure_cache_dir()
+    other = os.environ["NUMBA_CACHE_DIR"]
+    assert other != str(mine) and os.path.basename(other).startswith("distga-numba-")
+    assert stat.S_IMODE(os.stat(other).st_mode) == 0o700
+    os.rmdir(other)
     for where in ("tree", "user"):  # either of numba's own places: left to numba
-        monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+        os.environ["NUMBA_CACHE_DIR"] = ""
         writable[where] = True
         _numba_cache.ensure_cache_dir()
-        assert "NUMBA_CACHE_DIR" not in os.environ
+        assert os.environ["NUMBA_CACHE_DIR"] == ""
         writable[where] = False
 
 
@@ -102,6 +115,8 @@ def test_the_writer_child_runs_the_copy_of_distga_that_started_it(tmp_path):
     shutil.copytree(
         REPO / "distga", copy / "distga", ignore=shutil.ignore_patterns("*.nbi", "*.nbc")
     )
+    with open(copy / "distga" / "runlog" / "service.py", "a") as fh:  # this copy's mark
+        fh.write("\n\ndef writer_identity():\n    return 'the-copy:1'\n")
     code = textwrap.dedent(
         f"""
         import sys
@@ -125,7 +140,8 @@ def test_the_writer_child_runs_the_copy_of_distga_that_started_it(tmp_path):
     )
     assert p.returncode == 0, p.stderr
     assert p.stdout.strip() == str(copy / "distga")
-    assert (tmp_path / "c.h5").is_file()
+    with RunReader(tmp_path / "c.h5") as r:
+        assert r.attrs["writer"] == "the-copy:1"
 
 
 # a log with many populations takes a while to make: long enough to kill its writer then
@@ -203,11 +219,17 @@ def test_repair_leaves_a_cleanly_closed_log_as_it_is(tmp_path):
 
 def test_a_failure_reason_keeps_the_error_at_the_end_of_a_traceback():
     text = "writing the run log x.h5 failed:\nTraceback (most recent call last):\n"
-    text += '  File "a.py", line 1, in f\n' * 40 + "OSError: [Errno 28] No space left on device\n"
+    text += '  File "a.py", line 1, in f\n' * 40
+    # as h5py words a failed write: the time in it ends a line
+    text += "OSError: [Errno 27] Can't synchronously write data (file write failed: time = "
+    text += "Mon Dec 14 06:00:00 2026\n, filename = 'x.h5', error message = 'File too large')\n"
     reason = failure_reason(RunLogError(text))
-    assert reason.startswith("RunLogError: writing the run log x.h5 failed:")
-    assert reason.endswith("OSError: [Errno 28] No space left on device")
-    assert len(failure_reason(ValueError("v" * 900))) == 500
+    assert reason.startswith(
+        "RunLogError: writing the run log x.h5 failed: ... OSError: [Errno 27]"
+    )
+    assert reason.endswith("error message = 'File too large')") and 'File "a.py"' not in reason
+    long = failure_reason(ValueError("a" * 400 + "b" * 500))
+    assert len(long) == 500 and long.startswith("ValueError: aaa") and long.endswith("bbb")
 
 
 def test_out_paths_the_file_system_refuses_are_one_line(tmp_path, capsys):
@@ -224,9 +246,16 @@ def test_a_read_only_log_is_not_overwritten_or_resumed(tmp_path, capsys, monkeyp
         "access",
         lambda p, mode: False if str(p) == str(out) and mode == os.W_OK else real_access(p, mode),
     )
-    for extra, doing in ((["--overwrite"], "overwritten"), (["--resume"], "resumed")):
-        assert main(["run", ACTIVE, *SMALL, "--out", str(out), "--quiet", *extra]) == 2
-        assert f"is read-only, so it cannot be {doing}" in capsys.readouterr().err
+    assert main(["run", ACTIVE, *SMALL, "--out", str(out), "--quiet", "--overwrite"]) == 2
+    assert "is read-only, so it cannot be overwritten" in capsys.readouterr().err
+    assert main(["resume", str(out)]) == 0  # finished: nothing to write
+    assert "already finished" in capsys.readouterr().out
+    import h5py
+
+    with h5py.File(out, "r+") as f:
+        f.attrs["status"] = "interrupted"
+    assert main(["resume", str(out), "--quiet"]) == 2
+    assert "is read-only, so it cannot be resumed" in capsys.readouterr().err
     with RunReader(out) as r:
         assert r.generations == 4 and np.isfinite(r.best()["objective"])
 
@@ -250,11 +279,11 @@ def test_a_log_that_a_writer_on_another_host_keeps_changing_is_left_alone(
     (every generation, and every few seconds while it waits) says it is alive."""
     import threading
 
+    import h5py
+
     from distga import cli
 
     monkeypatch.setattr(cli, "STALE_SECONDS", 1.0)
-    monkeypatch.setattr(cli, "WRITER_WAIT_SECONDS", 1.0)
-    monkeypatch.setattr("distga.runlog.service.STALE_SECONDS", 1.0)
     out = _marked_running_elsewhere(tmp_path)
     data = out.read_bytes()
     done = threading.Event()
@@ -274,10 +303,17 @@ def test_a_log_that_a_writer_on_another_host_keeps_changing_is_left_alone(
         done.set()
         beat.join()
     assert out.read_bytes() == data
-    old = time.time() - 5  # its host died: the log stopped changing
-    os.utime(out, (old, old))
-    assert main(["run", ACTIVE, *SMALL, "--out", str(out), "--quiet", "--overwrite"]) == 0
-    assert _finished(out)
+    # its host died: the log stopped changing, a moment ago (watched for 1 s), or long ago
+    for age in (0.0, 5.0):
+        t0 = time.monotonic()
+        os.utime(out, (time.time() - age,) * 2)
+        assert main(["run", ACTIVE, *SMALL, "--out", str(out), "--quiet", "--overwrite"]) == 0
+        assert _finished(out)
+        with h5py.File(out, "r+") as f:
+            f.attrs["status"] = "running"
+            f.attrs["writer"] = "a-host-that-is-not-this-one:4242"
+        if age == 0.0:
+            assert time.monotonic() - t0 > 1.0
 
 
 def test_a_waiting_writer_touches_its_log(tmp_path):
@@ -292,3 +328,33 @@ def test_a_waiting_writer_touches_its_log(tmp_path):
         assert time.time() - os.stat(out).st_mtime < HEARTBEAT_SECONDS + 1.0
     finally:
         w.close()
+
+
+def test_a_log_replaced_while_its_run_writes_it_fails_the_run(tmp_path):
+    """A second run's ``--overwrite`` (or a deletion) while the first one writes: the
+    first one says so at its close (or within a heartbeat) instead of ending well."""
+    out = tmp_path / "taken.h5"
+    w = WriterProcess().create(out, {"job": "x"}, n_ranks=1, **{**MANY, "n_islands": 1})
+    os.replace(_new_file(tmp_path), out)
+    with pytest.raises(RunLogError, match="deleted or replaced by another process"):
+        w.close()
+
+
+def _new_file(tmp_path):
+    p = tmp_path / "other"
+    p.write_bytes(b"another run's log")
+    return p
+
+
+def test_overwrite_keeps_the_permissions_and_a_link_loop_is_one_line(tmp_path, capsys):
+    out = tmp_path / "shared.h5"
+    assert main(["run", ACTIVE, *SMALL, "--out", str(out), "--quiet"]) == 0
+    os.chmod(out, 0o664)
+    assert main(["run", ACTIVE, *SMALL, "--out", str(out), "--quiet", "--overwrite"]) == 0
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o664
+    loop = tmp_path / "loop.h5"
+    loop.symlink_to(loop)
+    for extra in ([], ["--overwrite"]):
+        assert main(["run", ACTIVE, "--out", str(loop), *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "loop.h5" in err

@@ -223,7 +223,6 @@ class IslandRunner:
                 "island_ranks": json.dumps(r.island_ranks),
             }
             writer.reopen(self.out, attrs, r.n_ranks)
-            writer.set_status("running")
             if self._stopping(done, g):  # it had finished but was not marked so
                 reason = run_stop_reason(done, self.isl["stop"])
                 writer.set_status(_status_of(reason), reason)

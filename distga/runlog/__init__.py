@@ -15,7 +15,7 @@ from .hdf5 import (
     library_versions,
     repair,
 )
-from .service import STALE_SECONDS, WriterProcess, recently_written, writer_state
+from .service import STALE_SECONDS, WriterProcess, changed_at, writer_state
 
 __all__ = [
     "DAMAGED",
@@ -29,6 +29,6 @@ __all__ = [
     "repair",
     "STALE_SECONDS",
     "WriterProcess",
-    "recently_written",
+    "changed_at",
     "writer_state",
 ]

@@ -225,6 +225,7 @@ class RunWriter:
             try:
                 self._create(attrs, *shapes)
                 _put_in_place(tmp, final, overwrite)
+                self._identity = _file_identity(final)
             except BaseException:
                 try:
                     self.f.close()
@@ -255,9 +256,13 @@ class RunWriter:
         self.generations = int(self.f.attrs["generations"])
         for k, v in (attrs or {}).items():
             self.f.attrs[k] = v
+        # running from here on, on disk before the reopen is answered: a check made
+        # meanwhile (another host's --resume) sees a run in progress
+        self.set_status("running", flush=False)
         self._fit_timing(n_ranks)
         self._bind()
         self.f.swmr_mode = True
+        self._identity = _file_identity(self.path)
         return self
 
     def _create(
@@ -510,8 +515,27 @@ class RunWriter:
                 return
         self.f.attrs[key] = value
 
+    def check_in_place(self) -> None:
+        """Raise unless the log's path still names this file (not deleted, not replaced
+        by another run's ``--overwrite``): the generations written since would be lost."""
+        if _file_identity(self.path) != self._identity:
+            raise RunLogError(
+                f"{self.path}: the run log was deleted or replaced by another process while "
+                "this run wrote it; what this run wrote since is lost"
+            )
+
+    def heartbeat(self) -> None:
+        """Touch the file (a writer on another host is alive while it changes), after
+        ``check_in_place``."""
+        self.check_in_place()
+        try:
+            os.utime(self.path)
+        except OSError:  # read-only now: the next write says so
+            pass
+
     def close(self) -> None:
-        """Cut every dataset to the committed generations and close the file."""
+        """Cut every dataset to the committed generations and close the file (then raise
+        if its path no longer names it)."""
         if self.f.id.valid:
             try:
                 for rows in [*self._pop_rows, self._timing_rows]:
@@ -520,6 +544,16 @@ class RunWriter:
             finally:
                 self._marker = None
                 self.f.close()
+            self.check_in_place()
+
+
+def _file_identity(path) -> tuple[int, int] | None:
+    """The device and inode that ``path`` names, None if it names nothing."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
 
 
 def _new_sibling(path: Path, suffix: str) -> str:
@@ -527,7 +561,7 @@ def _new_sibling(path: Path, suffix: str) -> str:
     file made there gets (the umask's, where ``mkstemp`` would give 0600)."""
     while True:
         # the log's name cut short, so that a long one (up to 255 bytes) still leaves room
-        name = os.path.join(path.parent, f".{path.name[:64]}.{secrets.token_hex(4)}{suffix}")
+        name = os.path.join(path.parent, f".{path.name[:32]}.{secrets.token_hex(4)}{suffix}")
         try:
             os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
             return name
@@ -539,6 +573,10 @@ def _put_in_place(tmp: str, final: Path, overwrite: bool) -> None:
     """Rename the made log ``tmp`` to ``final``; without ``overwrite`` only if ``final``
     does not exist (a hard link, which fails if it does, then the name dropped)."""
     if overwrite:
+        try:  # the replaced log's permissions (a group's shared log stays the group's)
+            os.chmod(tmp, stat.S_IMODE(os.stat(final).st_mode))
+        except OSError:  # none there: the umask's
+            pass
         os.replace(tmp, final)
         return
     try:

@@ -76,10 +76,10 @@ _OK = b"ok"  # the answer to a message that went well; otherwise the pickled tra
 _IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
 NICENESS = 5  # the writer yields the cores to busy ranks; it needs about 2 % of one
 POSTMORTEM_SECONDS = 30  # the child's limit for closing a file whose feeder died
-# a writer waiting for its next generation touches its log this often, so that a process on
-# another host (which cannot look the writer up) sees the run alive (``recently_written``)
+# a writer touches its log this often, so that a process on another host (which cannot
+# look the writer up) sees the run alive: the log changes (``changed_at``)
 HEARTBEAT_SECONDS = 5.0
-STALE_SECONDS = 30.0  # a running log unchanged this long has no live writer anywhere
+STALE_SECONDS = 15.0  # a running log unchanged this long has no live writer anywhere
 # rank 0 goes on while the writer is behind by at most LAG messages, none of them sent
 # more than LAG_SECONDS ago; beyond that it waits (a run whose processes are all killed
 # at once, the writer too, loses at most those)
@@ -192,23 +192,14 @@ def writer_identity() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def recently_written(path) -> float | None:
-    """Seconds since the log at ``path`` last changed, if fewer than ``STALE_SECONDS``
-    (a live writer changes it at every generation and every ``HEARTBEAT_SECONDS``); else
-    None. The file is opened first: on NFS an open fetches the attributes afresh."""
+def changed_at(path) -> float | None:
+    """The modification time of ``path`` (None if it cannot be read). The file is opened
+    first: on NFS an open fetches its attributes afresh."""
     try:
         os.close(os.open(path, os.O_RDONLY))
-        age = time.time() - os.stat(path).st_mtime
+        return os.stat(path).st_mtime
     except OSError:
         return None
-    return max(age, 0.0) if age < STALE_SECONDS else None
-
-
-def _heartbeat(path) -> None:
-    try:
-        os.utime(path)
-    except OSError:  # the log gone or read-only: the next write says so
-        pass
 
 
 def writer_state(identity: str) -> str:
@@ -513,9 +504,12 @@ def _decode(code: int, body: memoryview) -> tuple:
     raise RunLogError(f"unknown record {code} from the run's process")
 
 
-def _readable(fd: int) -> bool:
-    """Whether ``fd`` has input waiting (or its end)."""
-    return bool(select.select([fd], [], [], 0)[0])
+def _readable(fd: int, seconds: float = 0.0) -> bool:
+    """Whether ``fd`` has input waiting (or its end), waiting up to ``seconds`` for it
+    (``poll``, which takes any descriptor number, where ``select`` stops at 1024)."""
+    poller = select.poll()
+    poller.register(fd, select.POLLIN)
+    return bool(poller.poll(max(0, int(seconds * 1000))))
 
 
 def _serve(rfd: int, wfd: int) -> int:
@@ -536,9 +530,20 @@ def _serve(rfd: int, wfd: int) -> int:
     status = "running"
     ended = False  # the feeding process died without closing
     answering = True  # until rank 0 is found gone
+    beat_at = time.monotonic() + HEARTBEAT_SECONDS
     while not ended:
-        while writer is not None and not select.select([rfd], [], [], HEARTBEAT_SECONDS)[0]:
-            _heartbeat(writer.path)
+        # between messages and while they come, on time: the log is seen alive from other
+        # hosts, and a log deleted or replaced meanwhile is found within the period
+        while writer is not None and not failed:
+            left = beat_at - time.monotonic()
+            if left > 0 and _readable(rfd, left):
+                break
+            if left <= 0:
+                beat_at = time.monotonic() + HEARTBEAT_SECONDS
+                try:
+                    writer.heartbeat()
+                except BaseException:
+                    error, failed = traceback.format_exc(), True
         frame = _read_frame(rfd)
         if frame is None:
             break
