@@ -214,7 +214,7 @@ class RunWriter:
         if self.path.exists() and not self.path.is_file():
             raise RunLogError(f"{self.path}: not a regular file (a folder, device, pipe or socket)")
         if not overwrite and self.path.exists():
-            raise FileExistsError(errno.EEXIST, "the run log exists", str(self.path))
+            raise _exists(self.path)
         # made complete under a temporary name, then put in place: a process killed while it
         # makes the datasets (about 1 s for 200 islands) leaves no half-made log behind
         final = Path(os.path.realpath(self.path))  # through a link, its target, as "w" did
@@ -570,8 +570,9 @@ def _new_sibling(path: Path, suffix: str) -> str:
 
 
 def _put_in_place(tmp: str, final: Path, overwrite: bool) -> None:
-    """Rename the made log ``tmp`` to ``final``; without ``overwrite`` only if ``final``
-    does not exist (a hard link, which fails if it does, then the name dropped)."""
+    """Rename the made log ``tmp`` to ``final``: with ``overwrite`` over it, with its
+    permissions; else only if ``final`` does not exist (a hard link, which fails if it
+    does, then the name dropped)."""
     if overwrite:
         try:  # the replaced log's permissions (a group's shared log stays the group's)
             os.chmod(tmp, stat.S_IMODE(os.stat(final).st_mode))
@@ -582,13 +583,17 @@ def _put_in_place(tmp: str, final: Path, overwrite: bool) -> None:
     try:
         os.link(tmp, final)
     except FileExistsError:
-        raise FileExistsError(errno.EEXIST, "the run log exists", str(final)) from None
+        raise _exists(final) from None
     except OSError:  # a file system without hard links: check, then rename
         if final.exists():
-            raise FileExistsError(errno.EEXIST, "the run log exists", str(final)) from None
+            raise _exists(final) from None
         os.replace(tmp, final)
         return
     os.unlink(tmp)
+
+
+def _exists(path) -> FileExistsError:
+    return FileExistsError(errno.EEXIST, "the run log exists", str(path))
 
 
 def _open_read(path) -> h5py.File:
@@ -760,8 +765,7 @@ def repair(path: str | os.PathLike) -> int:
     tmp = _new_sibling(path, ".repair")
     try:
         n = _copy_committed(path, tmp)
-        os.chmod(tmp, stat.S_IMODE(os.stat(path).st_mode))
-        os.replace(tmp, path)
+        _put_in_place(tmp, path, overwrite=True)
     except BaseException:
         if os.path.isfile(tmp):  # a full disk: nothing half-written left beside the log
             os.unlink(tmp)
