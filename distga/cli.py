@@ -23,6 +23,7 @@ from .driver import EXIT_INTERRUPTED, Runner, summary_lines
 from .runlog import (
     DAMAGED,
     STALE_SECONDS,
+    UNFINISHED,
     RunLogError,
     RunReader,
     changed_at,
@@ -173,7 +174,7 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
         with RunReader(out) as r:
             stored = r.job
             r.verify()  # a damaged file: one line now, not a traceback after the warm-up
-            unfinished = r.status in ("running", "interrupted", "failed")
+            unfinished = r.status in UNFINISHED
     except RunLogError as e:
         raise UsageError(f"--resume: {e}") from None
     if unfinished and not os.access(out, os.W_OK):  # a finished one needs no writing

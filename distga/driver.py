@@ -25,7 +25,7 @@ from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
 from .problems import Evaluation, make_problem
-from .runlog import RunReader, WriterProcess, repair
+from .runlog import UNFINISHED, RunReader, WriterProcess, repair
 from .runlog.hdf5 import pack_rng_state, rng_state_text
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
@@ -212,12 +212,7 @@ class Runner:
             with RunReader(self.out) as reader:
                 last = self._restore(reader, rng)
                 status = reader.status
-            if (
-                last.stop_reason is not None
-                and status != "interrupted"
-                and status != "failed"
-                and status != "running"
-            ):
+            if last.stop_reason is not None and status not in UNFINISHED:
                 if not self.quiet:
                     self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
                 return self._result(status, last.stop_reason, last.generation, 0.0)

@@ -49,7 +49,7 @@ from ..driver import (
 )
 from ..ga import Encoding, Generation, assess, breed
 from ..problems import make_problem
-from ..runlog import RunReader, WriterProcess, repair
+from ..runlog import UNFINISHED, RunReader, WriterProcess, repair
 from .migration import migrate, topology_edges
 
 
@@ -212,7 +212,7 @@ class IslandRunner:
                 gens, done = self._restore(reader, rngs, mig_rng)
                 g = reader.generations
                 stop_reason = reader.attrs.get("stop_reason", "")
-            if status not in ("running", "interrupted", "failed"):
+            if status not in UNFINISHED:
                 if not self.quiet:
                     self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
                 return self._result(status, stop_reason, g, 0.0)

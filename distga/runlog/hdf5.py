@@ -48,6 +48,11 @@ import numpy as np
 FORMAT = "distga-run"
 FORMAT_VERSION = 1
 STATUSES = ("running", "converged", "max_generations", "target_reached", "interrupted", "failed")
+UNFINISHED = (
+    "running",
+    "interrupted",
+    "failed",
+)  # the statuses of a run that a resume goes on with
 RNG_BYTES = 512
 
 _PER_GENERATION = {
