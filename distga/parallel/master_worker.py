@@ -26,9 +26,11 @@ oversubscribed rank simply takes fewer. A problem whose analysis falls into
 independent parts (``n_parts``, ``evaluate_part``, ``combine``: the suspension's two
 road profiles) has the generation's last chunks (one a rank) handed out one part a
 task, so the end of a generation waits for half a block instead of a whole one. While
-the master's block runs, the master looks for results every 0.2 ms only while a worker
-may run dry (it holds no spare task and there is work to give it), else every 1 ms or
-20 ms: each look takes time from the block on the master's core. ``chunking =
+the master's block runs, its thread sleeps until shortly before the first worker is
+due to run out of tasks (estimated from each worker's measured seconds a design and
+the tasks it holds), looking for results ever more often as that time nears and every
+0.2 ms once it is close, and every 20 ms when there is nothing left to hand out: each
+look wakes a thread on the master's core and takes time from the block. ``chunking =
 "static"`` gives each rank one balanced slice instead (the master ``master_share`` of a
 worker's), the cheapest in messages when ranks are equal. Results are placed by
 index and the kernel's result does not depend on its batch, so any split gives
@@ -62,9 +64,12 @@ DOZE_SECONDS = 0.02
 PREFETCH = 2
 # the master's chunks go to a helper thread when a block takes at least this long
 THREAD_SECONDS = 0.002
-THREAD_POLL_SECONDS = 2e-4  # how often the master looks for results meanwhile
-RELAXED_POLL_SECONDS = 1e-3  # ... while every worker holds a spare task
-LAST_POLL_SECONDS = 0.02  # ... when there is nothing left to hand out
+# meanwhile the master looks for results at WAKE_FRACTION of the time until a worker is
+# due to run dry, every THREAD_POLL_SECONDS at the least (and close to that time), and
+# every LAST_POLL_SECONDS at the most (and when there is nothing left to hand out)
+THREAD_POLL_SECONDS = 2e-4
+WAKE_FRACTION = 0.75
+LAST_POLL_SECONDS = 0.02
 SENDS_SECONDS = 5.0  # at the close, the longest wait for tasks of a failed batch to go out
 
 
@@ -188,6 +193,8 @@ class MasterWorkerEvaluator:
         # messages and waking the workers would cost more than they save
         self.min_parallel_seconds = min_parallel_seconds
         self._seconds_per_design: float | None = None
+        # each worker's last measured seconds a design (nan: none yet), for its due times
+        self._worker_seconds = np.full(self.n_ranks, np.nan)
         self._helper = None  # the thread that runs the master's chunks of costly batches
         # the task sends in flight (each request keeps its message alive until it is done)
         self._sends: list = []
@@ -250,6 +257,8 @@ class MasterWorkerEvaluator:
         comm_s = np.zeros(self.n_ranks)
         counts = np.zeros(self.n_ranks, dtype=np.int64)
         outstanding: dict[int, deque] = {w: deque() for w in range(1, self.n_ranks)}
+        # when each worker is expected to have finished every task it holds
+        due = dict.fromkeys(outstanding, 0.0)
         next_row = 0  # dynamic hand-out: designs [next_row, n) are not yet assigned
         static = self.chunking == "static"
         mine: deque = deque()
@@ -282,6 +291,13 @@ class MasterWorkerEvaluator:
             """The designs a part task counts for (the parts of c designs add up to c)."""
             return c if part < 0 else c * (part + 1) // parts - c * part // parts
 
+        def expected(worker: int, chunk: tuple[int, int, int]) -> float:
+            """The seconds ``worker`` is expected to take for ``chunk``."""
+            spd = self._worker_seconds[worker]
+            if spd != spd:  # nan: nothing measured on this worker yet
+                spd = self._seconds_per_design or 0.0
+            return spd * share(chunk[1], chunk[2])
+
         def place(s: int, c: int, part: int, result: np.ndarray) -> None:
             if part < 0:
                 rows[s : s + c] = result
@@ -302,7 +318,9 @@ class MasterWorkerEvaluator:
             # never a blocking send: a task over the MPI's eager limit would wait for the
             # worker's receive while the worker waits to hand in its last result
             self._sends.append(self.comm.Isend(msg, dest=worker, tag=TAG_TASK))
-            comm_s[0] += time.perf_counter() - t0
+            t1 = time.perf_counter()
+            comm_s[0] += t1 - t0
+            due[worker] = max(due[worker], t1) + expected(worker, chunk)
             outstanding[worker].append(chunk)
             self.sent += share(c, part)
 
@@ -350,10 +368,18 @@ class MasterWorkerEvaluator:
             s, c, part = int(buf[0]), int(buf[1]), int(buf[4])
             busy[src] += buf[2]
             comm_s[src] += buf[3]
-            counts[src] += share(c, part)
+            k = share(c, part)
+            counts[src] += k
+            if k:
+                self._worker_seconds[src] = buf[2] / k
             place(s, c, part, buf[5:].reshape(c, -1))
             outstanding[src].popleft()
-            comm_s[0] += time.perf_counter() - t0
+            t1 = time.perf_counter()
+            comm_s[0] += t1 - t0
+            # the worker went on with its next task when it sent this result, which may
+            # be well before now (this thread sleeps while its block runs): keep the
+            # due time of the sends unless the worker is behind it
+            due[src] = min(due[src], t1 + sum(expected(src, ch) for ch in outstanding[src]))
             return src
 
         if static:
@@ -398,12 +424,14 @@ class MasterWorkerEvaluator:
                     start(take(cap=self._lanes))
                     continue
             if running:
-                # the master's core runs its block: look at the workers often only when
-                # one may run dry (no spare task) and there is work to give it; each
-                # look takes time from the block
+                # the master's core runs its block: look at the workers when one may be
+                # about to run dry and there is work to give it; each look wakes this
+                # thread on the block's core and takes time from the block
                 if next_row < n or pending:
-                    dry = any(len(q) < PREFETCH for q in outstanding.values())
-                    timeout = THREAD_POLL_SECONDS if dry else RELAXED_POLL_SECONDS
+                    ahead = min(due.values()) - time.perf_counter()
+                    timeout = min(
+                        LAST_POLL_SECONDS, max(THREAD_POLL_SECONDS, WAKE_FRACTION * ahead)
+                    )
                 else:
                     timeout = LAST_POLL_SECONDS  # nothing to hand out: wait for the block
                 if self._block_done.acquire(timeout=timeout):  # the block is done
