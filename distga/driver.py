@@ -25,7 +25,7 @@ from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
 from .problems import Evaluation, make_problem
-from .runlog import UNFINISHED, RunReader, WriterProcess, repair
+from .runlog import UNFINISHED, RunReader, WriterProcess, repair, writer_process
 from .runlog.hdf5 import pack_rng_state, rng_state_text
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
@@ -205,7 +205,9 @@ class Runner:
         rng = np.random.default_rng(self.job.seed)
         self.best = None
         last = None
-        compile_seconds = self.evaluator.warm_up() + warm_up_loops(self)
+        # the GA's loops first: the evaluator's warm-up then waits the less for other ranks
+        loops = warm_up_loops(self)
+        compile_seconds = self.evaluator.warm_up() + loops
         if resume and not has_generations(self.out):  # killed before its first: start again
             resume, self.overwrite = False, True
         if resume:
@@ -339,7 +341,7 @@ def check_warm_log(job: Job, path) -> None:
 def with_writer(body: Callable[[WriterProcess], RunResult]) -> RunResult:
     """``body(writer)`` with a run log writer process, closed after it (on an error the
     child closes the file itself, status ``failed`` unless one was set)."""
-    writer = WriterProcess()  # started first: its imports overlap the warm-up
+    writer = writer_process()  # started ahead, or now: its imports overlap the warm-up
     try:
         result = body(writer)
     except BaseException:

@@ -263,6 +263,81 @@ def test_the_writer_never_preempts_its_rank_and_its_pipe_holds_the_lag(tmp_path)
         w.close()
 
 
+def test_the_writer_runs_at_a_lower_priority_from_its_start(tmp_path):
+    # lowered by the parent as it starts the child, before the child's imports: a writer
+    # started ahead must not slow the job's checks and numba's start on a busy machine
+    w = WriterProcess()
+    try:
+        mine = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, w._proc.pid) == min(19, mine + service.NICENESS)
+        w.create(tmp_path / "a.h5", {"job": "x"}, **SHAPES)
+        assert os.getpriority(os.PRIO_PROCESS, w._proc.pid) == min(19, mine + service.NICENESS)
+    finally:
+        w.close()
+
+
+def test_a_writer_started_ahead_is_the_one_the_run_takes(tmp_path):
+    service.start_ahead()
+    service.start_ahead()  # one at most
+    assert len(service._ahead) == 1
+    ahead = service._ahead[0]
+    w = service.writer_process()
+    assert w is ahead and not service._ahead
+    w.create(tmp_path / "a.h5", {"job": "x"}, **SHAPES)
+    _write(w, 2)
+    w.close()
+    assert RunReader(tmp_path / "a.h5").generations == 2
+    assert service.writer_process() is not w  # taken: the next one is new
+    service.writer_process().close()
+
+
+def test_a_writer_started_ahead_and_not_taken_is_killed(tmp_path):
+    service.start_ahead()
+    proc = service._ahead[0]._proc
+    service.discard_ahead()
+    assert not service._ahead
+    assert proc.wait(timeout=10) == -signal.SIGKILL
+    # one that died before it was taken is replaced by a new one
+    service.start_ahead()
+    dead = service._ahead[0]
+    dead._proc.kill()
+    dead._proc.wait(timeout=10)
+    w = service.writer_process()
+    assert w is not dead
+    w.create(tmp_path / "b.h5", {"job": "x"}, **SHAPES)
+    w.close()
+
+
+def test_a_run_command_ends_through_its_exit_handlers_with_its_code(tmp_path):
+    # distga.entry ends a run's process without Python's teardown: the exit handlers
+    # still run, the output is flushed, the code is the command's, no writer is left
+    job = tmp_path / "bad.toml"
+    job.write_text("[ga]\npopulation = -4\n")
+    program = textwrap.dedent(
+        f"""
+        import atexit, sys
+        def last():  # registered first, so it runs last: after distga's own handlers
+            service = sys.modules["distga.runlog.service"]
+            print("handler ran; ahead", len(service._ahead), "unreaped", len(service._exiting))
+        atexit.register(last)
+        sys.argv = ["distga", "run", {str(job)!r}, "--out", {str(tmp_path / "r.h5")!r}]
+        from distga import entry
+        sys.stdout.write("unflushed ")
+        entry.main()
+        print("not reached")
+        """
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", program], capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 2, r.stderr
+    assert "ga.population" in r.stderr
+    assert "not reached" not in r.stdout
+    # the writer started ahead was killed and reaped by the exit handlers
+    assert r.stdout == "unflushed handler ran; ahead 0 unreaped 0\n"
+    assert not (tmp_path / "r.h5").exists()
+
+
 def test_a_packed_pcg64_state_is_stored_as_its_json(tmp_path):
     # rank 0 sends PCG64 states packed (two 128-bit integers); the log keeps the JSON of
     # bit_generator.state, whatever bytes the packed form ends in (zeros included)

@@ -200,7 +200,9 @@ class IslandRunner:
 
     def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rngs, mig_rng = island_streams(self.job.seed, self.k)
-        compile_seconds = self.router.warm_up() + warm_up_loops(self)
+        # the GA's loops first: the evaluator's warm-up then waits the less for other ranks
+        loops = warm_up_loops(self)
+        compile_seconds = self.router.warm_up() + loops
         gens: list[Generation] | None = None
         done = [None] * self.k  # generation at which each island met its stop rule
         g = 0

@@ -87,8 +87,14 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
 
     rank = comm.Get_rank()
     if rank != 0:
+        from ..runlog import discard_ahead
+
+        discard_ahead()  # one started where the launcher's variables did not tell the rank
         for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
             signal.signal(s, lambda *_: None)  # rank 0 decides; it stops us
+        from .._numba_start import start
+
+        start()  # while rank 0 checks the job: it would wait for this after the setup
         setup = comm.bcast(None, root=0)
         if not setup["ok"]:
             return setup["code"]

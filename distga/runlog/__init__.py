@@ -16,7 +16,15 @@ from .hdf5 import (
     library_versions,
     repair,
 )
-from .service import STALE_SECONDS, WriterProcess, changed_at, writer_state
+from .service import (
+    STALE_SECONDS,
+    WriterProcess,
+    changed_at,
+    discard_ahead,
+    start_ahead,
+    writer_process,
+    writer_state,
+)
 
 __all__ = [
     "DAMAGED",
@@ -32,5 +40,8 @@ __all__ = [
     "STALE_SECONDS",
     "WriterProcess",
     "changed_at",
+    "discard_ahead",
+    "start_ahead",
+    "writer_process",
     "writer_state",
 ]

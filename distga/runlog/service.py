@@ -265,6 +265,37 @@ def _reap(wait: bool = False) -> None:
 
 atexit.register(_reap, wait=True)
 
+_ahead: list[WriterProcess] = []  # a writer started ahead (``start_ahead``), not yet taken
+
+
+def start_ahead() -> None:
+    """Start the writer process that this process's run will take (``writer_process``)
+    now, so that its start (an interpreter with numpy and h5py: some 0.2 s of a core)
+    overlaps the job's checks and numba's start instead of delaying the run log's
+    creation. One not taken is killed at exit: it has opened no file."""
+    if not _ahead:
+        _ahead.append(WriterProcess())
+
+
+def writer_process() -> WriterProcess:
+    """The writer started ahead, if there is one and it lives, else a new one."""
+    while _ahead:
+        writer = _ahead.pop()
+        if writer._proc.poll() is None:
+            return writer
+        writer.discard()
+    return WriterProcess()
+
+
+def discard_ahead() -> None:
+    """Kill a writer started ahead and not taken (a job that failed its checks, a rank
+    that is not rank 0)."""
+    while _ahead:
+        _ahead.pop().discard()
+
+
+atexit.register(discard_ahead)  # runs before _reap (exit handlers run last first)
+
 
 class WriterProcess:
     """A ``RunWriter`` in a child process, with the ``RunWriter`` methods the runners use.
@@ -293,6 +324,12 @@ class WriterProcess:
         finally:
             os.close(to_child)
             os.close(from_child)
+        try:  # at once, before its imports: a writer started ahead yields the cores
+            os.setpriority(
+                os.PRIO_PROCESS, self._proc.pid, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS
+            )
+        except OSError:
+            pass
         self._queue: list = []  # records not yet sent (they go with the next commit)
         self._queued = 0  # their bytes
         self._waiting = 0  # answers not yet read
@@ -458,6 +495,16 @@ class WriterProcess:
         except BaseException:
             pass
 
+    def discard(self) -> None:
+        """End a child that was never given a file (``start_ahead``'s, not taken)."""
+        if self._closed:
+            return
+        self._closed = True
+        os.close(self._out)
+        os.close(self._in)
+        self._proc.kill()
+        _exiting.append(self._proc)
+
     def close(self) -> None:
         """Close the file and end the child; raises a write error not yet raised."""
         if self._closed:
@@ -518,10 +565,8 @@ def _serve(rfd: int, wfd: int) -> int:
 
     for name in _IGNORED:
         signal.signal(getattr(signal, name), signal.SIG_IGN)
-    try:  # the log can wait a little; the ranks' analyses should not
-        os.nice(NICENESS)
-    except OSError:
-        pass
+    # the parent lowered this process's priority (NICENESS) as it started it: the log
+    # can wait a little; the ranks' analyses should not
     batch()
     unbind()
     writer = None
