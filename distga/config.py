@@ -102,7 +102,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "chunking": Key(str, "dynamic", " or ".join(CHUNKING), CHUNKING),
         "min_parallel_seconds": Key(
             float,
-            0.01,
+            0.002,
             "seconds >= 0: smaller batches are analysed on rank 0 alone",
             _between(0, math.inf, hi_open=True),
         ),

@@ -17,7 +17,13 @@ from mpi4py import MPI
 
 from ..evaluators.serial import RankTiming
 from ..problems.base import Evaluation, Problem
-from .master_worker import MasterWorkerEvaluator, _poll, _unpack, raise_remote
+from .master_worker import (
+    MIN_PARALLEL_SECONDS,
+    MasterWorkerEvaluator,
+    _poll,
+    _unpack,
+    raise_remote,
+)
 
 TAG_ITASK, TAG_ISTOP, TAG_IRESULT, TAG_IERROR = 21, 22, 23, 24
 
@@ -48,7 +54,7 @@ class MPIRouter:
         island_ranks,
         master_share=1.0,
         chunking="dynamic",
-        min_parallel_seconds=0.01,
+        min_parallel_seconds=MIN_PARALLEL_SECONDS,
     ) -> None:
         self.world = world
         self.problem = problem
@@ -129,7 +135,12 @@ class MPIRouter:
 
 
 def lead_island(
-    problem: Problem, world, group, master_share=1.0, chunking="dynamic", min_parallel_seconds=0.01
+    problem: Problem,
+    world,
+    group,
+    master_share=1.0,
+    chunking="dynamic",
+    min_parallel_seconds=MIN_PARALLEL_SECONDS,
 ) -> int:
     """A non-zero island leader's loop: analyse rank 0's batches on this group."""
     import traceback

@@ -71,6 +71,9 @@ THREAD_POLL_SECONDS = 2e-4
 WAKE_FRACTION = 0.75
 LAST_POLL_SECONDS = 0.02
 SENDS_SECONDS = 5.0  # at the close, the longest wait for tasks of a failed batch to go out
+# a batch whose analyses would take less than this runs on the master alone (the job's
+# parallel.min_parallel_seconds; its default)
+MIN_PARALLEL_SECONDS = 0.002
 
 
 class RemoteError(RuntimeError):
@@ -172,7 +175,7 @@ class MasterWorkerEvaluator:
         master_share: float = 1.0,
         chunking: str = "dynamic",
         stop_requested: Callable[[], bool] | None = None,
-        min_parallel_seconds: float = 0.01,
+        min_parallel_seconds: float = MIN_PARALLEL_SECONDS,
     ):
         self.problem = problem
         self.comm = comm
