@@ -3,7 +3,9 @@
 Strong scaling keeps the job fixed; ``--weak`` multiplies the population by the
 number of ranks. Prints, per rank count, the run's wall time (generations only,
 without start-up and compilation), the speedup and efficiency against the
-smallest rank count, the analysis seconds summed over ranks ("busy s"), the
+smallest rank count, the median over the repeats of the whole command's wall time
+(``command s``: MPI's and the interpreters' start, the kernels' load and the exit
+too), the analysis seconds summed over ranks ("busy s"), the
 utilisation (busy over ranks x wall time: what the parallel layer loses to idle
 and messages) and the master's time outside analysis per generation. When busy
 grows with the rank count for the same analyses, the cores themselves got
@@ -23,8 +25,10 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from common import distga_command, mpiexec, out_dir, positive_int
@@ -93,6 +97,7 @@ def main(argv=None) -> int:
     best: dict[int, dict] = {}
     seconds: dict[int, list[float]] = {n: [] for n in args.ranks}  # each repeat's run
     ceilings: dict[int, list[float]] = {n: [] for n in args.ranks}
+    commands: dict[int, list[float]] = {n: [] for n in args.ranks}  # whole-command walls
     for rep in range(args.repeats):
         for n in args.ranks:
             out = args.out_dir / f"{label}-n{n}.h5"
@@ -112,7 +117,9 @@ def main(argv=None) -> int:
                 cmd += ["--set", f"ga.population={base_pop * n}"]
             if args.seed is not None:
                 cmd += ["--seed", str(args.seed)]
+            t0 = time.perf_counter()
             r = subprocess.run(cmd, capture_output=True, text=True)
+            commands[n].append(time.perf_counter() - t0)
             if r.returncode != 0:
                 sys.stderr.write(r.stdout + r.stderr)
                 return r.returncode
@@ -132,7 +139,7 @@ def main(argv=None) -> int:
     rows = [best[n] for n in args.ranks]
     print(
         f"{'ranks':>5} {'pop':>6} {'analyses':>9} {'seconds':>9} {'speedup':>8} "
-        f"{'eff.':>6} {'busy s':>8} {'util.':>6} {'master us/gen':>14}"
+        f"{'eff.':>6} {'command s':>10} {'busy s':>8} {'util.':>6} {'master us/gen':>14}"
     )
     for row in rows:
         if args.weak:
@@ -142,11 +149,13 @@ def main(argv=None) -> int:
             sp = rows[0]["seconds"] / row["seconds"] * rows[0]["ranks"]
             eff = sp / row["ranks"]
         row.update(speedup=sp, efficiency=eff)
+        row["command_seconds"] = statistics.median(commands[row["ranks"]])
         busy = sum(row["busy"])
         row["utilisation"] = busy / (row["ranks"] * row["seconds"])
         print(
             f"{row['ranks']:5d} {row['population']:6d} {row['analyses']:9d} "
-            f"{row['seconds']:9.3f} {sp:8.2f} {eff:6.2f} {busy:8.3f} {row['utilisation']:6.2f} "
+            f"{row['seconds']:9.3f} {sp:8.2f} {eff:6.2f} {row['command_seconds']:10.3f} "
+            f"{busy:8.3f} {row['utilisation']:6.2f} "
             f"{row['master_overhead_us']:14.0f}"
         )
     if args.ceiling and not args.weak and args.ranks[0] == 1:

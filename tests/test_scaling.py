@@ -80,6 +80,9 @@ def test_scaling_runner_and_plots(tmp_path):
     assert len(rows[1]["ceilings"]) == 1 and rows[1]["ceilings"][0] > 0  # one a repeat
     assert rows[1]["of_ceiling"] > 0 and "of ceiling" in r.stdout
     assert all(x["analyses"] == 3 * 32 for x in rows)  # no cache: a fixed workload
+    # the whole command (start-up and exit included) takes longer than its generations
+    assert all(x["command_seconds"] > x["seconds"] > 0 for x in rows)
+    assert "command s" in r.stdout
     r = subprocess.run(
         [
             sys.executable,

@@ -308,6 +308,17 @@ def test_a_writer_started_ahead_and_not_taken_is_killed(tmp_path):
     w.close()
 
 
+def test_a_writer_that_cannot_start_ahead_is_left_to_the_run(monkeypatch):
+    def no_processes():
+        raise OSError(11, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(service, "WriterProcess", no_processes)
+    service.start_ahead()  # no error here: the run's own start reports it
+    assert not service._ahead
+    with pytest.raises(OSError, match="temporarily"):
+        service.writer_process()
+
+
 def test_a_run_command_ends_through_its_exit_handlers_with_its_code(tmp_path):
     # distga.entry ends a run's process without Python's teardown: the exit handlers
     # still run, the output is flushed, the code is the command's, no writer is left
@@ -327,9 +338,7 @@ def test_a_run_command_ends_through_its_exit_handlers_with_its_code(tmp_path):
         print("not reached")
         """
     )
-    r = subprocess.run(
-        [sys.executable, "-c", program], capture_output=True, text=True, timeout=120
-    )
+    r = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert "ga.population" in r.stderr
     assert "not reached" not in r.stdout

@@ -272,9 +272,14 @@ def start_ahead() -> None:
     """Start the writer process that this process's run will take (``writer_process``)
     now, so that its start (an interpreter with numpy and h5py: some 0.2 s of a core)
     overlaps the job's checks and numba's start instead of delaying the run log's
-    creation. One not taken is killed at exit: it has opened no file."""
+    creation. One not taken is killed at exit: it has opened no file. A writer that
+    cannot be started now is not an error here: the run starts one when it needs it,
+    and reports why that fails."""
     if not _ahead:
-        _ahead.append(WriterProcess())
+        try:
+            _ahead.append(WriterProcess())
+        except OSError:
+            pass
 
 
 def writer_process() -> WriterProcess:
