@@ -44,7 +44,8 @@ def _end_now(code: int) -> None:
 
     atexit._run_exitfuncs()
     mpi = sys.modules.get("mpi4py.MPI")
-    if mpi is not None and mpi.Is_initialized() and not mpi.Is_finalized():
+    finalised = mpi is not None and mpi.Is_initialized() and not mpi.Is_finalized()
+    if finalised:
         mpi.Finalize()
     for stream in (sys.stdout, sys.stderr):
         try:
@@ -52,4 +53,12 @@ def _end_now(code: int) -> None:
                 stream.flush()
         except (OSError, ValueError):  # a closed pipe or stream: nothing more to say
             pass
+    if finalised:
+        # MPICH tells its process manager that a rank has finalised from a C exit
+        # handler: without it the manager takes the exit for a crash and kills the ranks
+        # still ending (exit 9). The C library's exit() runs the C handlers and still
+        # skips Python's teardown.
+        import ctypes
+
+        ctypes.CDLL(None).exit(code)
     os._exit(code)

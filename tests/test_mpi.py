@@ -302,3 +302,18 @@ def test_a_failed_batch_leaves_no_send_unmatched(tmp_path):
     assert r.returncode == 1 and "injected test fault on rank 1" in r.stderr
     for sign in ("Assertion", "pending", "Internal error"):
         assert sign not in r.stdout + r.stderr, r.stdout + r.stderr
+
+
+def test_every_rank_of_a_finished_job_ends_with_code_0(tmp_path):
+    """A run's processes skip Python's teardown at exit, but through the C library's
+    exit(): MPICH tells its process manager that a rank has finalised from a C exit
+    handler, and a rank gone without it made the manager kill the ranks still ending
+    (exit 9, 'BAD TERMINATION'; seen in 2 of 10 paper runs and 6 of 8 resumes of a
+    finished log on 4 ranks)."""
+    out = tmp_path / "done.h5"
+    r = run(["run", JOB, "--out", str(out), *SMALL], n=2)
+    assert r.returncode == 0, r.stdout + r.stderr
+    for _ in range(4):
+        r = run(["resume", str(out)], n=4)  # finished: nothing to do, so all exit together
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "nothing to do" in r.stdout and "BAD TERMINATION" not in r.stdout
