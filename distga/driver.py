@@ -205,9 +205,7 @@ class Runner:
         rng = np.random.default_rng(self.job.seed)
         self.best = None
         last = None
-        # the GA's loops first: the evaluator's warm-up then waits the less for other ranks
-        loops = warm_up_loops(self)
-        compile_seconds = self.evaluator.warm_up() + loops
+        compile_seconds = warm_up(self, self.evaluator)
         if resume and not has_generations(self.out):  # killed before its first: start again
             resume, self.overwrite = False, True
         if resume:
@@ -360,6 +358,14 @@ def has_generations(path) -> bool:
     """Whether the run log at ``path`` holds a complete generation to resume from."""
     with RunReader(path) as reader:
         return reader.generations > 0
+
+
+def warm_up(runner, evaluator) -> float:
+    """Compile or load everything ``runner``'s job runs; the seconds: the GA's and the
+    cache's loops first, so that the evaluator's warm-up, which waits for the other
+    ranks to load their kernels, waits the less."""
+    loops = warm_up_loops(runner)
+    return evaluator.warm_up() + loops
 
 
 def warm_up_loops(runner) -> float:

@@ -44,7 +44,7 @@ from ..driver import (
     restore_population,
     summary_lines,
     versions,
-    warm_up_loops,
+    warm_up,
     with_writer,
 )
 from ..ga import Encoding, Generation, assess, breed
@@ -200,9 +200,7 @@ class IslandRunner:
 
     def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rngs, mig_rng = island_streams(self.job.seed, self.k)
-        # the GA's loops first: the evaluator's warm-up then waits the less for other ranks
-        loops = warm_up_loops(self)
-        compile_seconds = self.router.warm_up() + loops
+        compile_seconds = warm_up(self, self.router)
         gens: list[Generation] | None = None
         done = [None] * self.k  # generation at which each island met its stop rule
         g = 0

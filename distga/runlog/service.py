@@ -284,11 +284,9 @@ def start_ahead() -> None:
 
 def writer_process() -> WriterProcess:
     """The writer started ahead, if there is one and it lives, else a new one."""
-    while _ahead:
-        writer = _ahead.pop()
-        if writer._proc.poll() is None:
-            return writer
-        writer.discard()
+    if _ahead and _ahead[-1]._proc.poll() is None:
+        return _ahead.pop()
+    discard_ahead()  # one that died before it was taken
     return WriterProcess()
 
 
@@ -504,10 +502,15 @@ class WriterProcess:
         """End a child that was never given a file (``start_ahead``'s, not taken)."""
         if self._closed:
             return
+        self._proc.kill()
+        self._let_go()
+
+    def _let_go(self) -> None:
+        """Close this end of the pipes; the child's exit (unmapping its libraries takes a
+        few milliseconds) is reaped later instead of waited for here."""
         self._closed = True
         os.close(self._out)
         os.close(self._in)
-        self._proc.kill()
         _exiting.append(self._proc)
 
     def close(self) -> None:
@@ -527,12 +530,7 @@ class WriterProcess:
             if error is not None:
                 raise error
         finally:
-            self._closed = True
-            os.close(self._out)
-            os.close(self._in)
-            # the file is closed; the child's exit (unmapping its libraries) takes a few
-            # milliseconds, so it is reaped later instead of waited for here
-            _exiting.append(self._proc)
+            self._let_go()  # the file is closed
 
 
 def _decode(code: int, body: memoryview) -> tuple:
