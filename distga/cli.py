@@ -285,11 +285,7 @@ def _info_lines(path) -> list[str]:
 
     with RunReader(path) as r:
         names = json.loads(r.attrs["names"])
-        analyses = (
-            int(r.dataset(0, "new_analyses").sum())
-            if r.n_islands == 1
-            else sum(int(r.dataset(i, "new_analyses").sum()) for i in range(r.n_islands))
-        )
+        analyses = r.analyses
         wall = float(r.dataset(0, "wall_time").sum())
         status = r.status
         if status == "running":
@@ -312,6 +308,7 @@ def _info_lines(path) -> list[str]:
                 r.generations,
                 analyses,
                 wall,
+                r.refined(),
             ),
         ]
 

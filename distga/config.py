@@ -9,6 +9,7 @@ writes the resolved job back as TOML (the text stored in every run log).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -54,6 +55,19 @@ ISLAND_CACHES = ("shared", "island")
 ISLAND_STOPS = ("any", "all")
 PROBLEM_KINDS = ("suspension", "analytic")
 CHUNKING = ("dynamic", "static")
+
+
+def hybrid_keys() -> dict[str, Key]:
+    """The ``[hybrid]`` keys, from ``HybridConfig``'s fields (their checks are its own,
+    applied at job load)."""
+    from .hybrid import HybridConfig
+
+    kinds = {"bool": bool, "int": int, "float": float}
+    return {
+        f.name: Key(kinds[str(f.type)], f.default, HybridConfig.ALLOWED[f.name])
+        for f in dataclasses.fields(HybridConfig)
+    }
+
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "problem": {
@@ -107,6 +121,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
             _between(0, math.inf, hi_open=True),
         ),
     },
+    "hybrid": hybrid_keys(),
     "islands": {
         # a new job may have at most MAX_ISLANDS (_cross_checks); stored ones, up to 10000
         "count": Key(int, 1, f"an integer in 1..{MAX_ISLANDS}", _between(1, 10**4)),
@@ -158,6 +173,11 @@ class Job:
 
     def ga_config(self) -> GAConfig:
         return GAConfig(**self.values["ga"])
+
+    def hybrid_config(self):
+        from .hybrid import HybridConfig
+
+        return HybridConfig(**self.values["hybrid"])
 
     def fitness_config(self) -> FitnessConfig:
         return FitnessConfig(**self.values["fitness"])
@@ -300,6 +320,17 @@ def _cross_checks(v: dict, new: bool = True) -> None:
             f"islands.count: {isl['count']} is out of range; allowed: an integer in "
             f"1..{MAX_ISLANDS}"
         )
+    if v["hybrid"]["enabled"] and isl["count"] > 1:
+        raise JobError(
+            "hybrid.enabled: the refinement runs on one population; allowed: "
+            "islands.count = 1 with hybrid.enabled = true"
+        )
+    try:
+        from .hybrid import HybridConfig
+
+        HybridConfig(**v["hybrid"])
+    except ValueError as e:
+        raise JobError(str(e)) from None
     if isl["migrants"] > ga["population"]:
         raise JobError(
             f"islands.migrants: {isl['migrants']} is out of range; allowed: "

@@ -24,6 +24,8 @@ from .config import Job, job_from_text
 from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
+from .hybrid import PHASES
+from .hybrid_stage import HybridStage, grid_best_record
 from .problems import Evaluation, make_problem
 from .runlog import UNFINISHED, RunReader, WriterProcess, repair, writer_process
 from .runlog.hdf5 import pack_rng_state, rng_state_text
@@ -82,6 +84,7 @@ def summary_lines(
     generations: int,
     analyses: int,
     seconds: float | None = None,
+    refined: dict | None = None,
 ) -> list[str]:
     out = [
         f"status {status}"
@@ -95,6 +98,10 @@ def summary_lines(
             f"best f = {best['objective']:.6g} ({feas}), found in generation {best['generation']}"
         )
         out += [f"  {n:>4s} = {v:.6g}" for n, v in zip(names, best["design"])]
+    if refined is not None:
+        feas = "feasible" if refined["feasible"] else "infeasible"
+        out.append(f"refined f = {refined['objective']:.6g} ({feas}), off the grid")
+        out += [f"  {n:>4s} = {v:.6g}" for n, v in zip(names, refined["design"])]
     return out
 
 
@@ -139,6 +146,18 @@ class Runner:
         self.cached = CachedEvaluation(self.cache, self._analyse)
         self.warm_logs = warm_logs or []
         self._analyse_seconds = 0.0
+        self.stage = None
+        if job.section("hybrid")["enabled"]:
+            self.stage = HybridStage(
+                job.hybrid_config(),
+                self.encoding,
+                self.cached,
+                self.cache.scope,
+                self._analyse,
+                stop_requested,
+                None if quiet else print_fn,
+            )
+        self.refined = None
 
     def _analyse(self, designs: np.ndarray) -> Evaluation:
         t0 = time.perf_counter()
@@ -173,6 +192,7 @@ class Runner:
             n_peaks=p.n_peaks,
             n_ranks=self.evaluator.n_ranks,
             overwrite=self.overwrite,
+            refinement_phases=PHASES if self.stage is not None else (),
         )
 
     def _record(
@@ -181,6 +201,8 @@ class Runner:
         """Send generation ``gen`` to the run log's writer process and commit it (the
         last generation's commit goes with the status and the close after it)."""
         self.best = record_population(writer, 0, gen, self.cached, seconds, rng, self.best)
+        if self.stage is not None:
+            self.stage.add_generation(gen.genomes, gen.evaluation)
         writer.append_timing(gen.generation - 1, timing, master_overhead)
         writer.commit(gen.generation, last=gen.stop_reason is not None)
 
@@ -191,6 +213,15 @@ class Runner:
         gen = restore_population(
             reader, 0, self.cached, self.encoding, self.config, self.fitness_config, rng
         )
+        if self.stage is not None:
+            data = {k: reader.dataset(0, k) for k in ("genomes", "objective", "constraints")}
+            for i in range(reader.generations):
+                self.stage.archive.add(
+                    self.encoding.levels(data["genomes"][i]),
+                    data["objective"][i],
+                    data["constraints"][i],
+                )
+            self.stage.restore(reader.refinement())
         best = reader.best()
         self.best = {
             k: (np.asarray(v) if isinstance(v, np.ndarray) else v) for k, v in best.items()
@@ -219,7 +250,7 @@ class Runner:
             repair(self.out)
             ev = self.evaluator
             writer.reopen(self.out, _resumed_attrs(ev.n_ranks, ev.library), ev.n_ranks)
-            if last.stop_reason is not None:  # it had finished but was not marked so
+            if last.stop_reason is not None and self.stage is None:  # finished, not marked
                 writer.set_status(_status_of(last.stop_reason), last.stop_reason)
                 writer.close()
                 return self._result(
@@ -258,6 +289,9 @@ class Runner:
                 t0 = time.perf_counter()
             else:
                 status, reason = _status_of(gen.stop_reason), gen.stop_reason
+                if self.stage is not None:
+                    self._refine(writer, gen)
+                    status, reason = _status_of(gen.stop_reason), gen.stop_reason
         except Interrupted:
             status, reason = "interrupted", "signal (generation in flight dropped)"
         except KeyboardInterrupt:
@@ -283,9 +317,28 @@ class Runner:
                 result.generations,
                 result.analyses,
                 seconds,
+                self.refined,
             ):
                 self.print(line)
         return result
+
+    def _refine(self, writer, gen: Generation) -> None:
+        """The hybrid's refinement after the GA's last generation ``gen``."""
+        result = self.stage.run(writer, self.cached.total_new)
+        if result.grid is not None and _beats(result.grid[2], result.grid[3], self.best):
+            peaks = self.stage.peaks_of(result.grid[1])
+            self.best = grid_best_record(
+                result, self.encoding, self.fitness_config, 0, gen.generation, peaks
+            )
+            writer.set_best(**self.best)
+        if result.refined is not None:
+            x, f, g = result.refined
+            self.refined = {
+                "design": x,
+                "objective": f,
+                "constraints": g,
+                "feasible": bool(np.all(g <= 0)),
+            }
 
     def _result(self, status, reason, generations, seconds) -> RunResult:
         return RunResult(
@@ -293,7 +346,9 @@ class Runner:
             reason,
             generations,
             self.best or {},
-            self.cached.total_new,
+            self.stage.total
+            if self.stage is not None and self.stage.ran
+            else self.cached.total_new,
             seconds,
             self.out,
             self.problem.names,
@@ -467,6 +522,16 @@ def improved_best(gen: Generation, best: dict | None, island: int) -> dict | Non
         "population": island,
         "feasible": feasible,
     }
+
+
+def _beats(f: float, g: np.ndarray, best: dict | None) -> bool:
+    """Whether a design of objective ``f`` and constraints ``g`` beats the ``best``
+    record (feasibility first, then the objective; a tie keeps the record)."""
+    if best is None:
+        return True
+    from .hybrid import better
+
+    return better(f, g, best["objective"], np.asarray(best["constraints"]))
 
 
 def best_candidate(gen: Generation) -> int:

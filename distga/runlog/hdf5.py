@@ -45,6 +45,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from . import refinement
+
 FORMAT = "distga-run"
 FORMAT_VERSION = 1
 STATUSES = ("running", "converged", "max_generations", "target_reached", "interrupted", "failed")
@@ -214,6 +216,7 @@ class RunWriter:
         n_peaks: int,
         n_ranks: int,
         overwrite: bool = False,
+        refinement_phases: tuple[str, ...] = (),
     ) -> None:
         self.path = Path(path)
         if self.path.exists() and not self.path.is_file():
@@ -228,6 +231,8 @@ class RunWriter:
         try:
             self.f = h5py.File(tmp, "w", libver="latest")
             try:
+                if refinement_phases:  # the hybrid's rows, made before the switch to SWMR
+                    refinement.create(self.f, refinement_phases, n_var, n_constraints, n_peaks)
                 self._create(attrs, *shapes)
                 _put_in_place(tmp, final, overwrite)
                 self._identity = _file_identity(final)
@@ -264,6 +269,7 @@ class RunWriter:
         # running from here on, on disk before the reopen is answered: a check made
         # meanwhile (another host's --resume) sees a run in progress
         self.set_status("running", flush=False)
+        refinement.ensure_analyses(self.f)
         self._fit_timing(n_ranks)
         self._bind()
         self.f.swmr_mode = True
@@ -281,6 +287,7 @@ class RunWriter:
         f.attrs["generations"] = 0
         f.attrs["n_islands"] = n_islands
         f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        refinement.ensure_analyses(f)
         for k, v in attrs.items():
             f.attrs[k] = v
         dims = {
@@ -508,6 +515,17 @@ class RunWriter:
     def set_attr(self, key: str, value) -> None:
         self.f.attrs[key] = value
 
+    def append_refinement(self, rows: dict, analyses: int) -> None:
+        """Commit a batch of the hybrid's refinement (``refinement.append``)."""
+        refinement.append(self.f, rows, analyses)
+
+    def set_refined(self, design, objective, constraints, feasible) -> None:
+        refinement.set_refined(self.f, design, objective, constraints, feasible)
+
+    def set_analyses(self, analyses: int) -> None:
+        """The root attribute ``analyses``: the run's analyses over every phase."""
+        refinement.set_count(self.f, "analyses", analyses)
+
     def _set_text(self, key: str, value: str) -> None:
         """Overwrite the text attribute ``key`` in place (a new one through ``attrs``,
         which deletes and writes it again: several times the metadata work)."""
@@ -546,6 +564,7 @@ class RunWriter:
                 for rows in [*self._pop_rows, self._timing_rows]:
                     for r in rows.values():
                         r.trim(self.generations)
+                refinement.trim(self.f)
             finally:
                 self._marker = None
                 self.f.close()
@@ -714,6 +733,21 @@ class RunReader:
     def best(self) -> dict:
         return {k: _plain(v[()]) for k, v in self.f["best"].items()}
 
+    def refinement(self) -> dict[str, np.ndarray] | None:
+        """The hybrid's committed refinement rows (``runlog.refinement``), None if none."""
+        return refinement.read(self.f)
+
+    def refined(self) -> dict | None:
+        """The refined design off the grid, None where there is none (yet)."""
+        return refinement.read_refined(self.f)
+
+    @property
+    def analyses(self) -> int:
+        """The run's analyses over every phase: the generations' and the refinement's."""
+        n = sum(int(self.dataset(i, "new_analyses").sum()) for i in range(self.n_islands))
+        rows = self.refinement()
+        return n + (int(rows["analysed"].sum()) if rows is not None else 0)
+
     def migrations(self) -> np.ndarray:
         m = self.f["migrations"][()]
         return m[m["generation"] <= self.generations]
@@ -792,7 +826,8 @@ def _closed_clean(path: Path) -> bool:
         if "migration_rng_state" in f:
             lengths.append(f["migration_rng_state"].shape[0])
         m = f["migrations"]
-        return set(lengths) <= {n} and (m.shape[0] == 0 or int(m["generation"].max()) <= n)
+        cut = set(refinement.committed_lengths(f)) <= {0}
+        return cut and set(lengths) <= {n} and (m.shape[0] == 0 or int(m["generation"].max()) <= n)
 
 
 def _copy_committed(path: Path, tmp: str) -> int:
@@ -803,7 +838,8 @@ def _copy_committed(path: Path, tmp: str) -> int:
         with h5py.File(tmp, "w", libver="latest") as out:
             for k, v in r.f.attrs.items():
                 out.attrs[k] = v
-            for name in ("populations", "timing", "best", "migrations", "migration_rng_state"):
+            names = ("populations", "timing", "best", "migrations", "migration_rng_state")
+            for name in (*names, refinement.GROUP, refinement.REFINED):
                 if name in r.f:
                     r.f.copy(r.f[name], out, name=name)
             for i in range(r.n_islands):
@@ -815,4 +851,5 @@ def _copy_committed(path: Path, tmp: str) -> int:
                 out["migration_rng_state"].resize(n, axis=0)
             m = out["migrations"]
             m.resize(int((m[()]["generation"] <= n).sum()), axis=0)
+            refinement.trim(out)
     return n

@@ -472,6 +472,22 @@ class WriterProcess:
     def set_attr(self, key: str, value) -> None:
         self._call("set_attr", key, value)
 
+    def append_refinement(self, rows: dict, analyses: int) -> None:
+        """Commit a batch of the hybrid's refinement rows (sent at once)."""
+        self._call("append_refinement", rows, analyses, reply=True)
+        while self._waiting > LAG:
+            self._answers(keep=self._waiting - 1)
+
+    def set_best(self, **values) -> None:
+        """Overwrite the ``best`` record's fields (``RunWriter.set_best``)."""
+        self._call("set_best", **values)
+
+    def set_refined(self, design, objective, constraints, feasible) -> None:
+        self._call("set_refined", design, objective, constraints, feasible)
+
+    def set_analyses(self, analyses: int) -> None:
+        self._call("set_analyses", analyses)
+
     def commit(self, generations: int, last: bool = False) -> None:
         """Commit generation ``generations``; waits only while the writer is behind by
         more than ``LAG`` messages or by one sent over ``LAG_SECONDS`` ago.

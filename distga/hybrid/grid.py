@@ -1,0 +1,86 @@
+"""A discrete local search on the GA's grid of levels, a whole neighbourhood a batch.
+
+Pseudocode of ``grid_search``::
+
+    current <- the starts (distinct level vectors)
+    repeat up to max_steps times, while some start still improves:
+        batch <- for every active start, each variable moved by -radius..+radius levels
+        evaluate the batch (one call: spread over the ranks, through the cache)
+        each start moves to its best neighbour if that beats it (feasibility first,
+        then objective), else it stops
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+
+import numpy as np
+
+from .elites import better, rank
+
+
+def neighbourhood(levels: np.ndarray, n_levels: int, radius: int, pairs: int = 0) -> np.ndarray:
+    """(k, n_var) every vector that differs from ``levels`` in one variable by 1..radius
+    levels, then (``pairs`` > 0) in two variables by 1..pairs levels each, inside
+    0..n_levels-1 (in a fixed order)."""
+    n_var = len(levels)
+    moves = [d for d in range(-radius, radius + 1) if d]
+    out = []
+    for v in range(n_var):
+        for d in moves:
+            q = levels.copy()
+            q[v] += d
+            out.append(q)
+    steps = [d for d in range(-pairs, pairs + 1) if d]
+    for a, b in itertools.combinations(range(n_var), 2):
+        for da, db in itertools.product(steps, steps):
+            q = levels.copy()
+            q[a] += da
+            q[b] += db
+            out.append(q)
+    out = np.array(out, dtype=np.int64).reshape(-1, n_var)
+    return out[((out >= 0) & (out < n_levels)).all(axis=1)]
+
+
+def grid_search(
+    starts: list[np.ndarray],
+    start_values: list[tuple[float, np.ndarray]],
+    n_levels: int,
+    radius: int,
+    max_steps: int,
+    evaluate: Callable[[np.ndarray], object],
+    pairs: int = 0,
+    fits: Callable[[int], bool] | None = None,
+) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """Descend from each start (level vectors) to a local optimum of the grid
+    (module docstring); ``start_values`` are the starts' (objective, constraints);
+    ``evaluate(levels)`` gives a batch's evaluation; ``fits(k)``, where given, says
+    whether a batch of k designs may still be asked for (else the search ends there).
+    Returns each start's final (levels, objective, constraints)."""
+    cur = [
+        (np.asarray(s, np.int64), float(f), np.asarray(g))
+        for s, (f, g) in zip(starts, start_values)
+    ]
+    active = list(range(len(cur)))
+    for _ in range(max_steps):
+        if not active:
+            break
+        parts = [neighbourhood(cur[c][0], n_levels, radius, pairs) for c in active]
+        batch = np.vstack(parts)
+        if fits is not None and not fits(len(batch)):
+            break
+        e = evaluate(batch)
+        f, g = np.asarray(e.objective), np.asarray(e.constraints)
+        still, at = [], 0
+        for c, part in zip(active, parts):
+            sl = slice(at, at + len(part))
+            at += len(part)
+            if not len(part):
+                continue
+            b = at - len(part) + int(rank(f[sl], g[sl])[0])
+            if better(f[b], g[b], cur[c][1], cur[c][2]):
+                cur[c] = (batch[b].copy(), float(f[b]), g[b].copy())
+                still.append(c)
+        active = still
+    return cur

@@ -1,0 +1,223 @@
+"""The hybrid's refinement after the GA: its settings, its phases and its result.
+
+Pseudocode of ``refine``::
+
+    elites  <- the GA's best distinct designs (EliteArchive)
+    grid    <- grid_search from each elite                        # phase "grid"
+    for each distinct grid result, best first, while evaluations remain:
+        refined <- slsqp_refine from it, off the grid              # phase "continuous"
+    grid    <- grid_search from the best corner of the refined design's grid cell
+               (every corner in one batch)                          # phase "regrid"
+    return the best grid design and the best refined design (feasibility first)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from .continuous import slsqp_refine
+from .elites import better, rank
+from .grid import grid_search
+
+PHASES = ("grid", "continuous", "regrid")
+
+
+@dataclass(frozen=True)
+class HybridConfig:
+    """Settings of the refinement (job section ``[hybrid]``).
+
+    ``evaluations`` caps the designs the refinement asks for (cache hits included, so
+    that the run is the same with the cache on or off); a phase stops at its next batch
+    once they are spent.
+    """
+
+    enabled: bool = False
+    elites: int = 5
+    min_distance: int = 16
+    grid_radius: int = 3
+    grid_pairs: int = 0
+    grid_steps: int = 50
+    grid_evaluations: int = 1000
+    continuous: bool = True
+    starts: int = 5
+    fd_step: float = 1e-5
+    max_iterations: int = 100
+    patience: int = 10
+    evaluations: int = 2000
+    regrid: bool = True
+    regrid_steps: int = 10
+
+    ALLOWED: ClassVar[dict[str, str]] = {
+        "enabled": "true or false: refine the GA's best designs after it",
+        "elites": "an integer >= 1: distinct elites of the GA's history refined",
+        "min_distance": "an integer >= 0: levels apart, in some variable, for distinct elites",
+        "grid_radius": "an integer >= 1: each variable moved by 1..radius levels",
+        "grid_pairs": "an integer >= 0: pairs of variables moved by 1..pairs levels (0: none)",
+        "grid_steps": "an integer >= 0: sweeps of the grid search at most",
+        "grid_evaluations": "an integer >= 0: designs the grid phase may ask for",
+        "continuous": "true or false: refine off the grid with SLSQP",
+        "starts": "an integer >= 0: distinct grid designs refined off the grid",
+        "fd_step": "in (0, 0.5): the difference step, a share of each variable's range",
+        "max_iterations": "an integer >= 1: SLSQP iterations a start at most",
+        "patience": "an integer >= 0: iterations without a better design before a start ends",
+        "evaluations": "an integer >= 0: designs the grid and continuous phases ask for in all",
+        "regrid": "true or false: search the grid again near the refined designs",
+        "regrid_steps": "an integer >= 0: sweeps of that search at most",
+    }
+
+    def __post_init__(self) -> None:
+        def bad(key, allowed, value):
+            raise ValueError(f"hybrid.{key} must be {allowed}; got {value!r}")
+
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            kind = {"bool": bool, "int": int, "float": float}[str(f.type)]
+            if kind is float and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)
+            if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
+                bad(f.name, self.ALLOWED[f.name], v)
+            if kind is int and v < (
+                1 if f.name in ("elites", "grid_radius", "max_iterations") else 0
+            ):
+                bad(f.name, self.ALLOWED[f.name], v)
+        if not (math.isfinite(self.fd_step) and 0 < self.fd_step < 0.5):
+            bad("fd_step", self.ALLOWED["fd_step"], self.fd_step)
+
+
+@dataclass
+class HybridResult:
+    """The best design on the grid and the best refined one (None where none)."""
+
+    grid: tuple[np.ndarray, np.ndarray, float, np.ndarray] | None  # levels, design, f, g
+    refined: tuple[np.ndarray, float, np.ndarray] | None  # design, f, g
+
+
+class Grid:
+    """The GA's grid: ``n_levels`` evenly spaced levels of each variable."""
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, n_levels: int) -> None:
+        self.lower, self.upper, self.n_levels = lower, upper, n_levels
+
+    def values(self, levels: np.ndarray) -> np.ndarray:
+        return self.lower + (self.upper - self.lower) * (levels / (self.n_levels - 1))
+
+    def nearest(self, design: np.ndarray) -> np.ndarray:
+        """The levels nearest to ``design``."""
+        u = (design - self.lower) / (self.upper - self.lower) * (self.n_levels - 1)
+        return np.clip(np.rint(u), 0, self.n_levels - 1).astype(np.int64)
+
+    def corners(self, design: np.ndarray) -> np.ndarray:
+        """(k, n_var) the levels of every corner of the grid cell holding ``design``
+        (each variable's level below and above it; one where it is on a level)."""
+        u = (design - self.lower) / (self.upper - self.lower) * (self.n_levels - 1)
+        u = np.clip(u, 0, self.n_levels - 1)
+        options = [sorted({int(np.floor(x)), int(np.ceil(x))}) for x in u]
+        return np.array(list(itertools.product(*options)), dtype=np.int64)
+
+
+def refine(
+    elites: list[tuple[np.ndarray, float, np.ndarray]],
+    grid: Grid,
+    config: HybridConfig,
+    evaluate: Callable[[np.ndarray, str, np.ndarray | None], object],
+) -> HybridResult:
+    """Run the phases of the module docstring from ``elites`` (levels, objective,
+    constraints), best first. ``evaluate(designs, phase, levels)`` analyses one batch
+    (``levels`` given for designs on the grid)."""
+    asked = [0]
+
+    def spent() -> bool:
+        return asked[0] >= config.evaluations
+
+    def batch(phase):
+        def ev(designs, levels=None):
+            asked[0] += len(designs)
+            return evaluate(designs, phase, levels)
+
+        return ev
+
+    def on_grid(phase):
+        ev = batch(phase)
+        return lambda L: ev(grid.values(L), L)
+
+    def search(starts, values, phase, steps, cap=None):
+        fits = None if cap is None else (lambda k: asked[0] + k <= cap)
+        return grid_search(
+            starts,
+            values,
+            grid.n_levels,
+            config.grid_radius,
+            steps,
+            on_grid(phase),
+            config.grid_pairs,
+            fits,
+        )
+
+    found = search(
+        [e[0] for e in elites],
+        [(e[1], e[2]) for e in elites],
+        "grid",
+        config.grid_steps,
+        config.grid_evaluations,
+    )
+    refined, path = None, []
+    if config.continuous:
+        refined = _continuous(found, grid, config, batch("continuous"), lambda: asked[0], path)
+    if refined is not None and config.regrid:  # outside the evaluations
+        near = np.vstack([grid.corners(refined[0])] + [grid.nearest(x)[None] for x in path])
+        _, first = np.unique(near, axis=0, return_index=True)
+        near = near[np.sort(first)]
+        e = on_grid("regrid")(near)
+        f, g = np.asarray(e.objective), np.asarray(e.constraints)
+        b = int(rank(f, g)[0])
+        found += search([near[b]], [(float(f[b]), g[b])], "regrid", config.regrid_steps)
+    best = None
+    for L, f, g in found:
+        if best is None or better(f, g, best[2], best[3]):
+            best = (L, grid.values(L), f, g)
+    return HybridResult(best, refined)
+
+
+def _continuous(found, grid: Grid, config: HybridConfig, ev, asked, path: list):
+    """SLSQP from the distinct grid results, best first; each start may ask for an equal
+    share of the evaluations left (``asked()``: those asked for so far)."""
+    starts, seen = [], set()
+    for i in sorted(range(len(found)), key=lambda i: _rank_key(found[i])):
+        key = found[i][0].tobytes()
+        if key not in seen:
+            seen.add(key)
+            starts.append(found[i])
+    starts = starts[: config.starts]
+    refined = None
+    for k, (L, _, _) in enumerate(starts):
+        left = config.evaluations - asked()
+        if left <= 0:
+            break
+        cap = asked() + left // (len(starts) - k)
+        r = slsqp_refine(
+            grid.values(L),
+            grid.lower,
+            grid.upper,
+            ev,
+            lambda cap=cap: asked() >= cap,
+            config.fd_step,
+            config.max_iterations,
+            config.patience,
+            path,
+        )
+        if r is not None and (refined is None or better(r[1], r[2], refined[1], refined[2])):
+            refined = r
+    return refined
+
+
+def _rank_key(item) -> tuple[float, float]:
+    _, f, g = item
+    v = float(np.maximum(g, 0).sum())
+    return (1.0, v) if v > 0 else (0.0, f)

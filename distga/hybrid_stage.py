@@ -1,0 +1,279 @@
+"""The hybrid's refinement as a stage of a run: its batches through the cache and the
+evaluator, each committed to the run log, replayed from the log on a resume.
+
+The searches themselves (``distga.hybrid``) are pure functions of the evaluations; a
+resumed run runs them again from the start and answers every batch already in the log
+from the log (its designs must match bitwise), then goes on analysing.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .cache import CachedEvaluation
+from .evaluators.serial import Interrupted
+from .ga import Encoding
+from .hybrid import PHASES, EliteArchive, HybridConfig, HybridResult, refine
+from .hybrid.plan import Grid
+from .problems import Evaluation
+
+FLUSH_SECONDS = 0.25
+
+
+class DesignCache:
+    """Analyses of designs off the grid, by their bytes (scope ``none``: no memory)."""
+
+    def __init__(self, scope: str) -> None:
+        self.keep = scope != "none"
+        self.rows: dict[bytes, tuple] = {}
+
+    def split(self, designs: np.ndarray) -> tuple[list[int], list[bytes]]:
+        keys = [d.tobytes() for d in designs]
+        todo = [i for i, k in enumerate(keys) if not (self.keep and k in self.rows)]
+        return todo, keys
+
+
+class HybridStage:
+    """Refine a population's elites after its GA; ``run(writer)`` returns the result.
+
+    Parameters
+    ----------
+    config : the job's ``[hybrid]`` settings
+    encoding : the GA's grid
+    cached : the GA's cached evaluation (grid designs go through its cache)
+    scope : the cache scope (designs off the grid are remembered unless ``none``)
+    analyse : the evaluator's ``analyse(designs) -> Evaluation``
+    """
+
+    def __init__(
+        self,
+        config: HybridConfig,
+        encoding: Encoding,
+        cached: CachedEvaluation,
+        scope: str,
+        analyse: Callable[[np.ndarray], Evaluation],
+        stop_requested: Callable[[], bool],
+        say: Callable[[str], None] | None,
+    ) -> None:
+        self.config = config
+        self.encoding = encoding
+        self.cached = cached
+        self.designs = DesignCache(scope)
+        self.analyse = analyse
+        self.stop_requested = stop_requested
+        self.say = say
+        self.archive = EliteArchive(config.elites, config.min_distance)
+        self.replay: list[dict] = []
+        self.step = 0
+        self.analysed = 0  # the refinement's analyses so far (replayed ones included)
+        self.rows = 0
+        self.peaks: dict[bytes, np.ndarray] = {}
+        self.ran = False
+        self.base = 0
+
+    # -- the GA's part ------------------------------------------------------
+    def add_generation(self, genomes: np.ndarray, evaluation) -> None:
+        self.archive.add(
+            self.encoding.levels(genomes), evaluation.objective, evaluation.constraints
+        )
+
+    def restore(self, rows: dict | None) -> None:
+        """The batches a killed run committed, to replay (``RunReader.refinement``)."""
+        if rows is None or not len(rows["step"]):
+            return
+        steps = rows["step"]
+        cuts = np.flatnonzero(np.diff(steps)) + 1
+        for part in np.split(np.arange(len(steps)), cuts):
+            self.replay.append({k: v[part] for k, v in rows.items() if k != "phases"})
+        self.rows = len(steps)
+
+    # -- the refinement -----------------------------------------------------
+    def run(self, writer, base_analyses: int) -> HybridResult:
+        """Refine, committing each batch to ``writer``; ``base_analyses``: the GA's."""
+        self.base, self.ran = base_analyses, True
+        self.writer = writer
+        grid = Grid(self.encoding.lower, self.encoding.upper, self.encoding.n_levels)
+        self.pending, self.flushed_at = [], time.monotonic()
+        try:
+            result = refine(self.archive.elites(), grid, self.config, self._evaluate)
+        finally:
+            self.flush()
+        if result.refined is not None:
+            x, f, g = result.refined
+            writer.set_refined(x, f, g, bool(np.all(g <= 0)))
+        writer.set_analyses(self.total)
+        return result
+
+    @property
+    def total(self) -> int:
+        return self.base + self.analysed
+
+    def _evaluate(self, designs: np.ndarray, phase: str, levels) -> Evaluation:
+        step = self.step
+        self.step += 1
+        if step < len(self.replay):
+            return self._replayed(step, designs, levels)
+        if self.stop_requested():
+            self.flush()
+            raise Interrupted
+        t0 = time.perf_counter()
+        e, analysed = self._analysed(designs, levels)
+        self.analysed += int(analysed.sum())
+        self._remember_peaks(designs, e)
+        self._queue(step, phase, designs, e, analysed)
+        self._track(phase, e, analysed, time.perf_counter() - t0, len(designs) > 1)
+        return e
+
+    def _track(self, phase, e: Evaluation, analysed, seconds, line: bool) -> None:
+        """Keep the phase's best and its counts; one progress line a grid sweep or a
+        continuous iteration (its difference batch)."""
+        if phase != getattr(self, "phase", None):
+            self.phase, self.phase_best, self.phase_counts = phase, None, [0, 0, 0.0]
+        b = int(np.lexsort((np.arange(len(e.objective)), e.objective, ~e.feasible))[0])
+        mine = (float(e.objective[b]), bool(e.feasible[b]))
+        pb = self.phase_best
+        if pb is None or (mine[1], -mine[0]) > (pb[1], -pb[0]):
+            self.phase_best = mine
+        c = self.phase_counts
+        c[0] += int(analysed.sum())
+        c[1] += len(analysed) - int(analysed.sum())
+        c[2] += seconds
+        if line and self.say is not None:
+            self.say(self._progress(phase))
+            self.phase_counts = [0, 0, 0.0]
+
+    def _analysed(self, designs, levels) -> tuple[Evaluation, np.ndarray]:
+        """The batch's evaluation, and which rows were analysed now (not cache hits)."""
+        if levels is not None:  # on the grid: through the GA's cache, by genome
+            plan, todo = self.cached.plan(self.encoding.genomes(levels), designs)
+            c = self.cached.cache
+            got = (
+                self.analyse(todo)
+                if len(todo) or plan[0] is None
+                else Evaluation.concatenate([], c.n_constraints, c.n_peaks)
+            )
+            e = self.cached.complete(plan, got)
+            analysed = np.zeros(len(designs), bool)
+            analysed[slice(None) if plan[0] is None else plan[1]] = True
+            return e, analysed
+        todo, keys = self.designs.split(designs)
+        analysed = np.zeros(len(designs), bool)
+        if todo:
+            got = self.analyse(designs[todo])
+            for j, i in enumerate(todo):
+                row = (got.objective[j], got.constraints[j], got.peaks[j], got.diverged[j])
+                if self.designs.keep:
+                    self.designs.rows[keys[i]] = row
+                analysed[i] = True
+        fresh = {keys[i]: j for j, i in enumerate(todo)}
+        rows = [
+            (
+                got.objective[fresh[k]],
+                got.constraints[fresh[k]],
+                got.peaks[fresh[k]],
+                got.diverged[fresh[k]],
+            )
+            if k in fresh
+            else self.designs.rows[k]
+            for k in keys
+        ]
+        return _evaluation(rows), analysed
+
+    def _remember_peaks(self, designs, e: Evaluation) -> None:
+        for x, p in zip(designs, e.peaks):
+            self.peaks[x.tobytes()] = p
+
+    def peaks_of(self, design: np.ndarray) -> np.ndarray:
+        return self.peaks[np.ascontiguousarray(design, np.float64).tobytes()]
+
+    def _queue(self, step, phase, designs, e: Evaluation, analysed) -> None:
+        """Queue a batch's rows for the log; they are committed together every
+        ``FLUSH_SECONDS`` (a killed run loses at most those, which a resume analyses
+        again: the same designs, the same result)."""
+        n = len(designs)
+        rows = {
+            "designs": designs,
+            "objective": e.objective,
+            "constraints": e.constraints,
+            "peaks": e.peaks,
+            "diverged": e.diverged,
+            "feasible": e.feasible,
+            "analysed": analysed,
+            "phase": np.full(n, PHASES.index(phase), np.uint8),
+            "step": np.full(n, step, np.int64),
+        }
+        self.pending.append(rows)
+        self.rows += n
+        if time.monotonic() - self.flushed_at > FLUSH_SECONDS:
+            self.flush()
+
+    def flush(self) -> None:
+        """Commit the queued rows to the run log."""
+        if self.pending:
+            rows = {k: np.concatenate([p[k] for p in self.pending]) for k in self.pending[0]}
+            self.pending = []
+            self.writer.append_refinement(rows, self.total)
+        self.flushed_at = time.monotonic()
+
+    def _replayed(self, step: int, designs: np.ndarray, levels) -> Evaluation:
+        r = self.replay[step]
+        if r["designs"].shape != designs.shape or not np.array_equal(r["designs"], designs):
+            raise ValueError(
+                f"the run log's refinement step {step} holds other designs than this "
+                "version asks for; it cannot be resumed by this version"
+            )
+        self.analysed += int(r["analysed"].sum())
+        e = Evaluation(r["objective"], r["constraints"], r["peaks"], r["diverged"])
+        self._remember_peaks(designs, e)
+        # the caches as the uninterrupted run left them: grid designs in the GA's, by
+        # genome; the others by their bytes
+        if levels is not None:
+            self.cached.cache.add_generation(self.encoding.genomes(levels), e)
+        elif self.designs.keep:
+            for x, row in zip(designs, zip(e.objective, e.constraints, e.peaks, e.diverged)):
+                self.designs.rows.setdefault(x.tobytes(), row)
+        return e
+
+    def _progress(self, phase) -> str:
+        f, feasible = self.phase_best
+        new, hits, seconds = self.phase_counts
+        where = "on the grid" if phase != "continuous" else "off the grid"
+        return (
+            f"{phase:>10s} {self.step:4d}  best f {f:10.5g}  "
+            f"feasible {'yes' if feasible else 'no '}"
+            f"  new {new:5d}  hits {hits:5d}  {seconds:8.3f} s  ({where})"
+        )
+
+
+def _evaluation(rows) -> Evaluation:
+    return Evaluation(
+        np.array([r[0] for r in rows], np.float64),
+        np.array([r[1] for r in rows], np.float64),
+        np.array([r[2] for r in rows], np.float64),
+        np.array([r[3] for r in rows], bool),
+    )
+
+
+def grid_best_record(result: HybridResult, encoding, fitness_config, island, generation, peaks):
+    """The run log's ``best`` record of the refinement's best grid design."""
+    from .ga.fitness import penalised_fitness
+
+    L, x, f, g = result.grid
+    feasible = bool(np.all(g <= 0))
+    fit = penalised_fitness(np.array([f]), g[None], np.array([not np.isfinite(f)]), fitness_config)[
+        0
+    ]
+    return {
+        "design": x,
+        "genome": encoding.genomes(L[None])[0],
+        "objective": f,
+        "fitness": float(fit),
+        "constraints": g,
+        "peaks": peaks,
+        "generation": generation,
+        "population": island,
+        "feasible": feasible,
+    }

@@ -1,0 +1,134 @@
+"""The hybrid's refinement in the run log: one row an evaluated design, committed a batch
+at a time, and the refined design.
+
+Layout::
+
+    /refinement/   designs (R, n_var), objective (R,), constraints (R, m), peaks (R, p),
+                   diverged, feasible, analysed (R,) bool (False: a cache hit),
+                   phase (R,) uint8 (index into the attribute ``phases``),
+                   step (R,) int64 (the batch: rows of one step were asked for together)
+    /refined/      design (n_var), objective, constraints (m), feasible: the best design
+                   off the grid (NaN until the refinement ends)
+    / attrs        refinement_rows (the commit marker: readers trust that many rows),
+                   analyses (the run's analyses over every phase)
+
+The rows are written, flushed, and only then ``refinement_rows`` is raised, as the
+generations' marker is.
+"""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+
+GROUP = "refinement"
+REFINED = "refined"
+MARKER = "refinement_rows"
+COLUMNS = {
+    # name: (tail shape key, dtype)
+    "designs": ("V", np.float64),
+    "objective": ("", np.float64),
+    "constraints": ("M", np.float64),
+    "peaks": ("K", np.float64),
+    "diverged": ("", np.bool_),
+    "feasible": ("", np.bool_),
+    "analysed": ("", np.bool_),
+    "phase": ("", np.uint8),
+    "step": ("", np.int64),
+}
+
+
+def create(f: h5py.File, phases: tuple[str, ...], n_var: int, n_constraints: int, n_peaks: int):
+    """Make the refinement's datasets and markers (before the switch to SWMR)."""
+    dims = {"V": n_var, "M": n_constraints, "K": n_peaks, "": None}
+    g = f.create_group(GROUP)
+    g.attrs["phases"] = ",".join(phases)
+    for name, (key, dtype) in COLUMNS.items():
+        tail = tuple(dims[c] for c in key if dims[c] is not None)
+        g.create_dataset(
+            name, shape=(0, *tail), maxshape=(None, *tail), chunks=(256, *tail), dtype=dtype
+        )
+    r = f.create_group(REFINED)
+    r.create_dataset("design", data=np.full(n_var, np.nan))
+    r.create_dataset("objective", data=np.array(np.nan))
+    r.create_dataset("constraints", data=np.full(n_constraints, np.nan))
+    r.create_dataset("feasible", data=np.zeros((), np.bool_))
+    f.attrs[MARKER] = 0
+
+
+def ensure_analyses(f: h5py.File) -> None:
+    """The root attribute ``analyses`` (before SWMR: a log of an earlier version lacks it)."""
+    if "analyses" not in f.attrs:
+        f.attrs["analyses"] = np.int64(0)
+
+
+def set_count(f: h5py.File, name: str, value: int) -> None:
+    """Overwrite the integer root attribute ``name`` in place (allowed under SWMR)."""
+    attr = h5py.h5a.open(f.id, name.encode())
+    attr.write(np.array(value, dtype=np.int64))
+
+
+def append(f: h5py.File, rows: dict, analyses: int) -> int:
+    """Write a batch of rows after the committed ones, flush, then raise the marker and
+    the analyses count and flush again; the rows committed after it."""
+    g = f[GROUP]
+    start = int(f.attrs[MARKER])
+    n = len(rows["objective"])
+    for name in COLUMNS:
+        ds = g[name]
+        ds.resize(start + n, axis=0)
+        ds[start : start + n] = np.asarray(rows[name], dtype=ds.dtype)
+    f.flush()
+    set_count(f, MARKER, start + n)
+    set_count(f, "analyses", analyses)
+    f.flush()
+    return start + n
+
+
+def set_refined(f: h5py.File, design, objective, constraints, feasible) -> None:
+    r = f[REFINED]
+    r["design"][...] = np.asarray(design, np.float64)
+    r["objective"][...] = float(objective)
+    r["constraints"][...] = np.asarray(constraints, np.float64)
+    r["feasible"][...] = bool(feasible)
+    f.flush()
+
+
+def trim(f: h5py.File) -> None:
+    """Cut the rows past the marker (at close, and in a repaired copy)."""
+    if GROUP in f:
+        n = int(f.attrs[MARKER])
+        for ds in f[GROUP].values():
+            if ds.shape[0] != n:
+                ds.resize(n, axis=0)
+
+
+def committed_lengths(f: h5py.File) -> list[int]:
+    """The row counts that must equal the marker in a cleanly closed log."""
+    if GROUP not in f:
+        return []
+    return [ds.shape[0] - int(f.attrs[MARKER]) for ds in f[GROUP].values()]
+
+
+def read(f: h5py.File) -> dict[str, np.ndarray] | None:
+    """The committed rows (None: a log without a refinement), with ``phases``."""
+    if GROUP not in f:
+        return None
+    n = int(f.attrs[MARKER])
+    g = f[GROUP]
+    out = {name: g[name][:n] for name in COLUMNS if name in g}
+    out["phases"] = tuple(str(g.attrs["phases"]).split(","))
+    return out
+
+
+def read_refined(f: h5py.File) -> dict | None:
+    """The refined design (None: no refinement in this log, or not finished)."""
+    if REFINED not in f:
+        return None
+    r = f[REFINED]
+    out = {k: r[k][()] for k in ("design", "objective", "constraints", "feasible")}
+    if not np.isfinite(out["objective"]):
+        return None
+    out["objective"] = float(out["objective"])
+    out["feasible"] = bool(out["feasible"])
+    return out

@@ -1,0 +1,249 @@
+"""The hybrid GA: grid search, SLSQP off the grid, the log, resume and rank invariance."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from mpi_util import REPO, mpiexec, run, wait_for_writer
+
+from distga.cli import main
+from distga.config import load_job
+from distga.driver import Runner
+from distga.evaluators import SerialEvaluator
+from distga.hybrid import EliteArchive, HybridConfig, refine
+from distga.hybrid.continuous import slsqp_refine
+from distga.hybrid.grid import grid_search, neighbourhood
+from distga.hybrid.plan import Grid
+from distga.problems import make_problem
+from distga.runlog import RunReader
+
+JOB = REPO / "jobs" / "hybrid-active.toml"
+FIELDS = ("designs", "objective", "constraints", "peaks", "phase", "step", "feasible")
+
+
+def _bowl(target, limit=None):
+    """evaluate(levels) of sum (L - target)^2, feasible where L[0] <= limit."""
+
+    def ev(L):
+        L = np.asarray(L, float)
+        g = np.zeros((len(L), 1)) - 1 if limit is None else (L[:, :1] - limit)
+        return SimpleNamespace(objective=((L - target) ** 2).sum(axis=1), constraints=g)
+
+    return ev
+
+
+def test_grid_search_reaches_the_grid_optimum_and_puts_feasibility_first():
+    target = np.array([30, 5, 60])
+    start = np.array([[0, 40, 10]])
+    e = _bowl(target)(start)
+    out = grid_search([start[0]], [(e.objective[0], e.constraints[0])], 64, 3, 100, _bowl(target))
+    assert out[0][0].tolist() == target.tolist() and out[0][1] == 0
+    ev = _bowl(target, limit=20)
+    e = ev(start)
+    out = grid_search([start[0]], [(e.objective[0], e.constraints[0])], 64, 3, 100, ev)
+    assert out[0][0].tolist() == [20, 5, 60]  # the best feasible, not the unconstrained one
+    assert (out[0][2] <= 0).all()
+
+
+def test_neighbourhood_stays_on_the_grid_and_pairs_move_two_variables():
+    n = neighbourhood(np.array([0, 63]), 64, 2)
+    assert n.tolist() == [[1, 63], [2, 63], [0, 61], [0, 62]]
+    p = neighbourhood(np.array([5, 5]), 64, 1, pairs=1)
+    assert len(p) == 4 + 4 and ((np.abs(p - 5) > 0).sum(axis=1) == 2).sum() == 4
+
+
+def _quadratic(X):
+    """min (x - 0.3)^2 + (y - 0.7)^2 s.t. x + y <= 0.8: the optimum is (0.2, 0.6)."""
+    X = np.atleast_2d(X)
+    f = (X[:, 0] - 0.3) ** 2 + (X[:, 1] - 0.7) ** 2
+    return SimpleNamespace(objective=f, constraints=(X.sum(axis=1) - 0.8)[:, None])
+
+
+def test_slsqp_refine_finds_the_constrained_optimum_off_the_grid():
+    lo, hi = np.zeros(2), np.ones(2)
+    r = slsqp_refine(np.array([0.9, 0.9]), lo, hi, _quadratic, lambda: False)
+    assert np.allclose(r[0], [0.2, 0.6], atol=1e-4) and r[2][0] <= 0
+
+
+def _two_peaks(X):
+    """f = max of two peaks that cross at the optimum; the epigraph form is smooth there."""
+    X = np.atleast_2d(X)
+    p1 = (X[:, 0] - 0.2) ** 2 + 0.5 * (X[:, 1] - 0.4) ** 2 + 0.3 * X[:, 0]
+    p2 = (X[:, 0] - 0.9) ** 2 + 0.5 * (X[:, 1] - 0.4) ** 2
+    peaks = np.column_stack([p1, p2])
+    g = (0.3 - X[:, 1])[:, None]  # y >= 0.3
+    return SimpleNamespace(objective=peaks.max(axis=1), constraints=g, peaks=peaks)
+
+
+def test_the_epigraph_form_reaches_the_minimum_of_a_maximum():
+    x = np.linspace(0, 1, 1001)
+    X, Y = np.meshgrid(x, x)
+    e = _two_peaks(np.column_stack([X.ravel(), Y.ravel()]))
+    brute = e.objective[e.constraints[:, 0] <= 0].min()
+    r = slsqp_refine(np.array([0.05, 0.95]), np.zeros(2), np.ones(2), _two_peaks, lambda: False)
+    assert r[2][0] <= 0 and r[1] <= brute + 1e-7
+
+
+def test_elite_archive_keeps_the_best_distinct_feasible_designs():
+    a = EliteArchive(size=2, min_distance=3)
+    L = np.array([[0, 0], [1, 0], [10, 10], [20, 20]])
+    a.add(L, np.array([1.0, 0.5, 2.0, 0.1]), np.array([[-1.0], [-1.0], [-1.0], [1.0]]))
+    got = a.elites()
+    assert [e[0].tolist() for e in got] == [
+        [1, 0],
+        [10, 10],
+    ]  # [0, 0] too near, [20, 20] infeasible
+
+
+def _suspension_refine(config, seed_designs):
+    p = make_problem({"problem": "suspension", "variant": "active"})
+    grid = Grid(p.lower, p.upper, 64)
+    asked = []
+
+    def ev(X, phase, levels):
+        asked.append(len(X))
+        return p.evaluate(X)
+
+    elites = []
+    for L in seed_designs:
+        e = p.evaluate(grid.values(np.array([L])))
+        elites.append((np.array(L), float(e.objective[0]), e.constraints[0]))
+    return refine(elites, grid, config, ev), asked
+
+
+def test_refine_keeps_to_its_evaluations_and_is_deterministic():
+    cfg = HybridConfig(enabled=True, elites=2, evaluations=300, grid_evaluations=150)
+    starts = [[3, 0, 17, 0, 35, 16, 0, 60], [0, 1, 40, 0, 62, 2, 0, 32]]
+    a, asked = _suspension_refine(cfg, starts)
+    b, _ = _suspension_refine(cfg, starts)
+    assert np.array_equal(a.refined[0], b.refined[0]) and a.grid[0].tolist() == b.grid[0].tolist()
+    assert a.refined[1] <= a.grid[2] + 1e-12 or not (a.grid[3] <= 0).all()
+    # the grid phase and the continuous phase stop at their caps (the regrid is apart)
+    assert sum(asked) <= cfg.evaluations + 2**8 + cfg.regrid_steps * 48 + 9
+
+
+def _run(tmp_path, name, *extra, ranks=None, seed=3):
+    out = tmp_path / f"{name}.h5"
+    args = ["run", str(JOB), "--out", str(out), "--seed", str(seed), "--quiet", *extra]
+    r = run(args, n=ranks, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _refinement(path):
+    with RunReader(path) as r:
+        rows = r.refinement()
+        return (
+            {k: rows[k] for k in FIELDS},
+            r.refined(),
+            r.best(),
+            int(r.attrs["analyses"]),
+            r.analyses,
+        )
+
+
+def _same(a, b):
+    rows_a, ref_a, best_a = a[:3]
+    rows_b, ref_b, best_b = b[:3]
+    for k in FIELDS:
+        assert np.array_equal(rows_a[k], rows_b[k]), k
+    for k in ("design", "objective", "constraints", "feasible"):
+        assert np.array_equal(ref_a[k], ref_b[k]), k
+    for k in ("design", "objective", "genome", "generation"):
+        assert np.array_equal(best_a[k], best_b[k]), k
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    return _refinement(_run(tmp_path_factory.mktemp("hybrid"), "ref"))
+
+
+def test_a_hybrid_run_logs_its_refinement_and_reports_both_designs(tmp_path, reference, capsys):
+    rows, refined, best, analyses_attr, analyses = reference
+    assert set(np.unique(rows["phase"])) == {0, 1, 2}  # grid, continuous, regrid
+    assert np.all(np.diff(rows["step"]) >= 0)
+    assert refined["feasible"] and np.all(refined["constraints"] <= 0)
+    assert best["feasible"] and refined["objective"] < best["objective"]
+    p = make_problem({"problem": "suspension", "variant": "active"})
+    levels = (refined["design"] - p.lower) / (p.upper - p.lower) * 63
+    assert np.abs(levels - np.rint(levels)).max() > 1e-3  # off the grid
+    grid_levels = (best["design"] - p.lower) / (p.upper - p.lower) * 63
+    assert np.allclose(grid_levels, np.rint(grid_levels))  # best/ stays on the grid
+    assert analyses_attr == analyses > 0
+    out = _run(tmp_path, "again")
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "refined f = " in text and "off the grid" in text and f"{analyses} analyses" in text
+
+
+def test_the_cache_only_saves_analyses(tmp_path, reference):
+    off = _refinement(_run(tmp_path, "nocache", "--set", 'cache.scope="none"'))
+    _same(off, reference)
+    assert off[3] > reference[3]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("ranks", [2, 3])
+def test_the_refinement_is_the_same_on_any_number_of_ranks(tmp_path, reference, ranks):
+    _same(_refinement(_run(tmp_path, f"n{ranks}", ranks=ranks)), reference)
+
+
+def test_an_interrupted_refinement_resumes_to_the_uninterrupted_result(tmp_path, reference):
+    job = load_job(JOB, seed=3)
+    out = tmp_path / "cut.h5"
+    calls = []
+
+    def stop():  # once per generation, then once per refinement batch: stop mid-refinement
+        calls.append(1)
+        return len(calls) > 120
+
+    ev = SerialEvaluator(make_problem(job.problem_spec()))
+    r = Runner(job, ev, out, quiet=True, stop_requested=stop).run()
+    assert r.status == "interrupted"
+    with RunReader(out) as log:
+        assert 0 < int(log.attrs["refinement_rows"]) and log.refined() is None
+    ev = SerialEvaluator(make_problem(job.problem_spec()))
+    r = Runner(job, ev, out, quiet=True).run(resume=True)
+    assert r.status == "converged"
+    got = _refinement(out)
+    _same(got, reference)
+    assert got[3] == reference[3]  # the same analyses: nothing was analysed twice
+
+
+@pytest.mark.mpi
+def test_a_killed_hybrid_run_resumes_to_the_same_result_on_two_ranks(tmp_path):
+    slow = ["--set", "problem.repeat=15", "--seed", "3", "--quiet"]
+    ref = tmp_path / "ref.h5"
+    r = run(["run", str(JOB), "--out", str(ref), *slow], n=2, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "killed.h5"
+    cmd = mpiexec() + ["-n", "2", sys.executable, "-m", "distga", "run", str(JOB)]
+    proc = subprocess.Popen(
+        [*cmd, "--out", str(out), *slow],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        cwd=REPO,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            with RunReader(out) as log:
+                if int(log.attrs.get("refinement_rows", 0)) > 300:
+                    break
+        except Exception:
+            pass
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before its refinement could be cut"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    wait_for_writer(out)
+    r = run(["resume", str(out), "--quiet"], n=2, timeout=300)
+    assert r.returncode == 0, r.stderr
+    _same(_refinement(out), _refinement(ref))
