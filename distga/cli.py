@@ -210,8 +210,20 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
     return job
 
 
-def prepare_run(args) -> tuple:
-    """Validate everything a run needs; returns (job, out, resume). Raises UsageError."""
+def prepare_run(args, ranks: int = 1) -> tuple:
+    """Validate everything a run on ``ranks`` MPI ranks needs; returns (job, out, resume).
+    Raises UsageError."""
+    job, out, resume = _prepare(args)
+    backend = job.section("parallel")["backend"]
+    if ranks > 1 and backend != "auto":
+        raise UsageError(
+            f"parallel.backend = {backend!r} runs in one process, not on {ranks} MPI ranks; "
+            'start it without mpiexec, or set parallel.backend = "auto"'
+        )
+    return job, out, resume
+
+
+def _prepare(args) -> tuple:
     if args.command == "resume":
         out = Path(args.run)
         _check_out(out, True, False, label="resume")
@@ -425,22 +437,31 @@ def _run_command(args, stop: StopFlag) -> int:
         stop.install()  # again: starting MPI may have set handlers of its own
     if comm is not None and comm.Get_size() > 1:
         return parallel.main_mpi(
-            comm, args, prepare_run, functools.partial(run_job, stop=stop), UsageError
+            comm,
+            args,
+            functools.partial(prepare_run, ranks=comm.Get_size()),
+            functools.partial(run_job, stop=stop),
+            UsageError,
         )
     try:
         job, out, resume = prepare_run(args)
     except (UsageError, JobError) as e:
         print(f"distga: error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    from .evaluators import SerialEvaluator
+    from .evaluators import make_evaluator
     from .evaluators.router import LocalRouter
     from .problems import make_problem
 
-    evaluator = SerialEvaluator(make_problem(job.problem_spec()))
+    evaluator = make_evaluator(make_problem(job.problem_spec()), job.section("parallel"))
     count = job.section("islands")["count"]
     if count > 1:
         evaluator = LocalRouter(evaluator, count)
-    return run_job(job, out, resume, args, evaluator, stop)
+    code = 1
+    try:
+        code = run_job(job, out, resume, args, evaluator, stop)
+    finally:
+        evaluator.close(code)  # a thread pool's threads end with the run
+    return code
 
 
 def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag) -> int:

@@ -19,9 +19,13 @@ from typing import Any
 import tomllib
 
 from .cache import SCOPES
+from .evaluators import BACKENDS
 from .ga import SELECTIONS, FitnessConfig, GAConfig
+from .islands.migration import EMIGRANTS, REPLACEMENTS, TOPOLOGIES
+from .problems import PROBLEMS
 from .problems.analytic import MAX_VARIABLES, MAX_WORK
 from .problems.suspension import MAX_REPEAT, VARIANTS, steps_of
+from .registry import Registry
 
 
 class JobError(ValueError):
@@ -33,7 +37,13 @@ class Key:
     kind: type  # int, float, bool, str, list (of numbers, for edges / bounds)
     default: Any
     allowed: str  # human-readable range, shown in errors
-    check: Any = None  # callable(value) -> bool, or a tuple of allowed values
+    check: Any = None  # callable(value) -> bool, a tuple of allowed values, or a Registry
+
+    def allowed_text(self) -> str:
+        """``allowed``; for a registry, its names now (entries may be added after import)."""
+        if isinstance(self.check, Registry):
+            return " or ".join(self.check)
+        return self.allowed
 
 
 def _between(lo, hi, lo_open=False, hi_open=False):
@@ -44,20 +54,17 @@ def _between(lo, hi, lo_open=False, hi_open=False):
 
 
 _POS = _between(0, math.inf, lo_open=True, hi_open=True)
-TOPOLOGIES = ("ring", "fully_connected", "random", "edges")
 # each island is some twenty datasets of the log: 1000 of them take the writer about 1.3 GB
 # and 40 s to make (10000, which earlier versions took, 13 GB)
 MAX_ISLANDS = 1024
-EMIGRANTS = ("best", "random")
-REPLACEMENTS = ("worst", "random", "if_better")
 ISLAND_CACHES = ("shared", "island")
 ISLAND_STOPS = ("any", "all")
-PROBLEM_KINDS = ("suspension", "analytic")
 CHUNKING = ("dynamic", "static")
+MAX_THREADS = 1024
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "problem": {
-        "kind": Key(str, "suspension", "suspension or analytic", PROBLEM_KINDS),
+        "kind": Key(str, "suspension", "a registered problem kind", PROBLEMS),
         "variant": Key(str, "active", "active or passive", VARIANTS),
         "dt": Key(float, 0.0025, "a step > 0 [s]", _POS),
         "t_end": Key(float, 5.0, "a horizon > 0 [s], a whole number of steps", _POS),
@@ -72,12 +79,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
             int, 0, f"an integer in 0..{MAX_WORK} (analytic problem cost)", _between(0, MAX_WORK)
         ),
         "bounds": Key(dict, {}, "a table {variable = [lower, upper]}"),
+        # a user's problem: its class by import path and its keyword arguments
+        "class": Key(str, None, 'an import path "module.path:ClassName"'),
+        "params": Key(dict, {}, "a table of the class's keyword arguments"),
     },
     "ga": {
         "population": Key(int, 100, "an integer in 2..10000000", _between(2, 10**7)),
         "bits_per_variable": Key(int, 6, "an integer in 1..30", _between(1, 30)),
         "gray": Key(bool, False, "true or false"),
-        "selection": Key(str, "rank", " or ".join(SELECTIONS), SELECTIONS),
+        "selection": Key(str, "rank", "a registered selection", SELECTIONS),
         "rank_pressure": Key(float, 1.8, "in [1, 2]", _between(1, 2)),
         "tournament_size": Key(int, 2, "an integer in 1..1000000", _between(1, 10**6)),
         "crossover_probability": Key(float, 1.0, "in [0, 1]", _between(0, 1)),
@@ -106,6 +116,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
             "seconds >= 0: smaller batches are analysed on rank 0 alone",
             _between(0, math.inf, hi_open=True),
         ),
+        # in one process: "auto" and "serial" analyse in this thread, "threads" on a pool;
+        # under mpiexec with 2+ ranks, "auto" is the MPI master/worker evaluator
+        "backend": Key(str, "auto", "a registered backend", BACKENDS),
+        "threads": Key(
+            int,
+            0,
+            f"an integer in 0..{MAX_THREADS} (0: one a usable core; backend threads)",
+            _between(0, MAX_THREADS),
+        ),
     },
     "islands": {
         # a new job may have at most MAX_ISLANDS (_cross_checks); stored ones, up to 10000
@@ -114,10 +133,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
             int, 5, "an integer in 1..1000000000 (generations)", _between(1, 10**9)
         ),
         "migrants": Key(int, 2, "an integer in 0..ga.population", _between(0, 10**7)),
-        "topology": Key(str, "ring", " or ".join(TOPOLOGIES), TOPOLOGIES),
+        "topology": Key(str, "ring", "a registered topology", TOPOLOGIES),
         "edges": Key(list, [], "a list of [source, target] island pairs (topology = edges)"),
-        "emigrants": Key(str, "best", " or ".join(EMIGRANTS), EMIGRANTS),
-        "replacement": Key(str, "worst", " or ".join(REPLACEMENTS), REPLACEMENTS),
+        "emigrants": Key(str, "best", "a registered emigrant policy", EMIGRANTS),
+        "replacement": Key(str, "worst", "a registered replacement policy", REPLACEMENTS),
         "cache": Key(str, "island", " or ".join(ISLAND_CACHES), ISLAND_CACHES),
         "stop": Key(str, "all", "any (all stop when one converges) or all", ISLAND_STOPS),
     },
@@ -142,18 +161,15 @@ class Job:
         return self.values[name]
 
     def problem_spec(self) -> dict:
+        """The description ``make_problem`` builds the job's problem from: its kind and
+        the ``[problem]`` keys that kind reads (an empty table left out)."""
         p = self.values["problem"]
-        if p["kind"] == "analytic":
-            return {"problem": "analytic", "n_var": p["n_var"], "work": p["work"]}
-        spec = {
-            "problem": "suspension",
-            "variant": p["variant"],
-            "dt": p["dt"],
-            "t_end": p["t_end"],
-            "repeat": p["repeat"],
-        }
-        if p["bounds"]:
-            spec["bounds"] = {k: tuple(v) for k, v in p["bounds"].items()}
+        spec = {"problem": p["kind"]}
+        for k in PROBLEMS.get(p["kind"]).keys:
+            if not (isinstance(p[k], dict) and not p[k]):
+                spec[k] = p[k]
+        if "bounds" in spec:
+            spec["bounds"] = {k: tuple(v) for k, v in spec["bounds"].items()}
         return spec
 
     def ga_config(self) -> GAConfig:
@@ -188,8 +204,13 @@ def _coerce(where: str, key: Key, value: Any) -> Any:
             ) from None
     ok_type = isinstance(value, key.kind) and not (key.kind is int and isinstance(value, bool))
     if not ok_type:
-        raise JobError(f"{where}: expected {_typename(key.kind)} ({key.allowed}); got {value!r}")
-    if isinstance(key.check, tuple):
+        raise JobError(
+            f"{where}: expected {_typename(key.kind)} ({key.allowed_text()}); got {value!r}"
+        )
+    if isinstance(key.check, Registry):
+        if value not in key.check:
+            raise JobError(f"{where}: {value!r} is not allowed; allowed: {', '.join(key.check)}")
+    elif isinstance(key.check, tuple):
         if value not in key.check:
             raise JobError(f"{where}: {value!r} is not allowed; allowed: {', '.join(key.check)}")
     elif key.check is not None and not key.check(value):
@@ -247,29 +268,51 @@ def validate(raw: dict, stored: bool = False) -> Job:
                 out[k] = key.default
         values[section] = out
     values["problem"]["bounds"] = _check_bounds(values["problem"]["bounds"])
+    if "class" in raw.get("problem", {}) and "kind" not in raw["problem"]:
+        values["problem"]["kind"] = "class"  # a class alone names the kind
+    _check_user_problem(values["problem"])
     if not stored:
         _check_kind_keys(values["problem"])
     _cross_checks(values, new=not stored)
     return Job(values)
 
 
-# the [problem] keys that only one kind of problem reads
-KIND_KEYS = {
-    "suspension": ("variant", "dt", "t_end", "repeat", "bounds"),
-    "analytic": ("n_var", "work"),
-}
-
-
 def _check_kind_keys(prob: dict) -> None:
     """A ``[problem]`` key that the job's kind does not read is an error (unless it has
     its default value, as a stored job lists every key)."""
-    for kind, keys in KIND_KEYS.items():
-        for k in keys:
-            if prob["kind"] != kind and prob[k] != SCHEMA["problem"][k].default:
-                raise JobError(
-                    f"problem.{k}: only the {kind} problem reads it (this job's "
-                    f"problem.kind is {prob['kind']!r}); remove it or set kind = {kind!r}"
-                )
+    mine = PROBLEMS.get(prob["kind"]).keys
+    for k, key in SCHEMA["problem"].items():
+        if k == "kind" or k in mine or prob[k] == key.default:
+            continue
+        readers = [name for name in PROBLEMS if k in PROBLEMS.get(name).keys]
+        raise JobError(
+            f"problem.{k}: only the {' or '.join(readers)} problem reads it (this job's "
+            f"problem.kind is {prob['kind']!r}); remove it or set kind = {readers[0]!r}"
+        )
+
+
+def _check_user_problem(prob: dict) -> None:
+    """``problem.class`` is given where the kind reads it; ``problem.params`` holds plain
+    values that the run log's TOML text can hold (numbers, strings, booleans, arrays)."""
+    if "class" in PROBLEMS.get(prob["kind"]).keys and prob["class"] is None:
+        raise JobError(
+            f"problem.class: needed with problem.kind = {prob['kind']!r}; allowed: "
+            f"{SCHEMA['problem']['class'].allowed}"
+        )
+    for name, v in prob["params"].items():
+        if not name.isidentifier():
+            raise JobError(f"problem.params.{name}: not a keyword argument name")
+        if not _plain(v):
+            raise JobError(
+                f"problem.params.{name}: expected a number, a string, a boolean or an "
+                f"array of them; got {v!r}"
+            )
+
+
+def _plain(v: Any) -> bool:
+    if isinstance(v, list):
+        return all(_plain(x) for x in v)
+    return isinstance(v, (bool, int, float, str))
 
 
 def _cross_checks(v: dict, new: bool = True) -> None:
@@ -307,6 +350,9 @@ def _cross_checks(v: dict, new: bool = True) -> None:
         )
     if isl["count"] > 1 and isl["cache"] == "shared" and v["cache"]["scope"] == "generation":
         raise JobError('islands.cache: "shared" needs cache.scope = "run" or "none"')
+    par = v["parallel"]
+    if new and par["threads"] and par["backend"] != "threads":
+        raise JobError('parallel.threads: only read with parallel.backend = "threads"')
     if isl["topology"] == "edges":
         edges = isl["edges"]
         for e in edges:
@@ -375,7 +421,8 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
             if not isinstance(table, dict) or "." in leaf:
                 raise JobError(
                     f"--set {text!r}: {section}.{sub} is not a table of plain keys "
-                    "(the one such table is problem.bounds, e.g. problem.bounds.k1=[0, 1e5])"
+                    "(such tables are problem.bounds and problem.params, e.g. "
+                    "problem.bounds.k1=[0, 1e5])"
                 )
             raw[section][sub] = {**table, leaf: value}
         else:

@@ -79,5 +79,5 @@ class SerialEvaluator:
         self._busy, self._designs = 0.0, 0
         return t
 
-    def close(self) -> None:
-        pass
+    def close(self, exit_code: int = 0) -> None:
+        """Nothing to let go (the ``Evaluator`` protocol's close)."""

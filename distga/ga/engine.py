@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..registry import Registry
 from ._kernels import (
     assess_arrays,
     cross_and_mutate_drawing,
@@ -33,9 +34,16 @@ from ._kernels import (
 )
 from .encoding import Encoding
 from .fitness import FitnessConfig
-from .operators import cumulative_rank_probabilities, rank_order, tournament_selection
+from .operators import (
+    cumulative_rank_probabilities,
+    rank_order,
+    rank_selection,
+    tournament_selection,
+)
 
-SELECTIONS = ("rank", "tournament")
+# ga.selection: name -> select(fitness, n_select, rng, config) -> (n_select,) indices
+# into the population (the parent pool, consecutive rows paired for crossover)
+SELECTIONS: Registry[Callable] = Registry("ga.selection")
 DEFAULT_FITNESS = FitnessConfig()
 STOP_REASONS = ("converged", "target_reached", "max_generations")
 
@@ -105,25 +113,58 @@ class Generation:
     best_feasible_index: int = -1  # the fittest feasible design, -1 when none is
 
 
+@SELECTIONS.register("rank")
+def select_rank(
+    fitness: np.ndarray, n_select: int, rng: np.random.Generator, config: GAConfig
+) -> np.ndarray:
+    """Whitley's linear ranking roulette with ``config.rank_pressure``."""
+    return rank_selection(fitness, n_select, rng, config.rank_pressure)
+
+
+@SELECTIONS.register("tournament")
+def select_tournament(
+    fitness: np.ndarray, n_select: int, rng: np.random.Generator, config: GAConfig
+) -> np.ndarray:
+    """Tournaments of ``config.tournament_size`` drawn with replacement."""
+    return tournament_selection(fitness, n_select, rng, config.tournament_size)
+
+
+def parent_pool(fitness: np.ndarray, rng: np.random.Generator, config: GAConfig) -> np.ndarray:
+    """The ``config.population`` parent indices that ``config.selection`` draws, checked:
+    a registered operator that returns anything else is a ``ValueError`` naming it."""
+    n = config.population
+    pool = np.asarray(SELECTIONS.get(config.selection)(fitness, n, rng, config))
+    if pool.shape != (n,) or not np.issubdtype(pool.dtype, np.integer):
+        raise ValueError(
+            f"ga.selection {config.selection!r}: returned {pool.dtype} of shape {pool.shape}; "
+            f"expected ({n},) integer indices"
+        )
+    if n and not (0 <= pool.min() and pool.max() < len(fitness)):
+        raise ValueError(
+            f"ga.selection {config.selection!r}: an index is outside 0..{len(fitness) - 1}"
+        )
+    return pool
+
+
 def breed(
     genomes: np.ndarray, fitness: np.ndarray, rng: np.random.Generator, config: GAConfig
 ) -> np.ndarray:
     """The next generation's genomes from the current one (selection, crossover, mutation).
 
-    The draws and the arithmetic are those of ``rank_selection`` (or
-    ``tournament_selection``), ``one_point_crossover`` and ``bit_flip_mutation``
-    applied in turn; the draws are made from ``rng``'s bit generator and the loops run
-    in one compiled call.
+    The draws and the arithmetic are those of the selection operator registered as
+    ``config.selection``, ``one_point_crossover`` and ``bit_flip_mutation`` applied in
+    turn; the draws are made from ``rng``'s bit generator and the loops run compiled.
     """
     n = config.population
     bits = rng.bit_generator.ctypes
     draws = function_address(bits.next_double), function_address(bits.next_uint32)
     pc, pm = config.crossover_probability, config.mutation_probability
-    if config.selection == "rank":
+    if SELECTIONS.get(config.selection) is select_rank:
+        # the same draws as select_rank and the crossover's, in one compiled call
         cum = cumulative_rank_probabilities(len(fitness), config.rank_pressure)
         children = rank_breed_drawing(*draws, bits.state_address, genomes, fitness, cum, n, pc, pm)
     else:
-        pool = genomes[tournament_selection(fitness, n, rng, config.tournament_size)]
+        pool = genomes[parent_pool(fitness, rng, config)]
         children = cross_and_mutate_drawing(*draws, bits.state_address, pool, pc, pm)
     if config.elitism:
         children[n - config.elitism :] = genomes[rank_order(fitness)[: config.elitism]]

@@ -9,6 +9,7 @@ and incoming migrants are merged *before* the next breeding.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,33 +17,55 @@ import numpy as np
 from ..ga import Encoding, FitnessConfig, GAConfig, Generation, assess
 from ..ga.operators import rank_order
 from ..problems.base import Evaluation
+from ..registry import Registry
+
+# islands.topology: name -> edges(count, seed, generation, edges) -> [(source, target)]
+TOPOLOGIES: Registry[Callable] = Registry("islands.topology")
+# islands.emigrants: name -> choose(fitness, k, rng) -> indices of the k emigrants
+EMIGRANTS: Registry[Callable] = Registry("islands.emigrants")
+# islands.replacement: name -> slots(fitness, incoming, rng) -> (residents, migrants)
+REPLACEMENTS: Registry[Callable] = Registry("islands.replacement")
 
 
 def topology_edges(
     kind: str, count: int, seed: int = 0, generation: int = 0, edges: list | None = None
 ) -> list[tuple[int, int]]:
-    """Directed edges ``(source, target)`` of one migration.
-
-    ``ring``: i -> i+1; ``fully_connected``: every ordered pair; ``random``: each
-    island sends to one other island drawn from a generator seeded by
-    ``(seed, generation)`` (the same on every process); ``edges``: as given.
-    """
+    """Directed edges ``(source, target)`` of one migration by the topology registered
+    as ``kind`` (none for fewer than two islands)."""
+    make = TOPOLOGIES.get(kind)
     if count < 2:
         return []
-    if kind == "ring":
-        return [(i, (i + 1) % count) for i in range(count)]
-    if kind == "fully_connected":
-        return [(i, j) for i in range(count) for j in range(count) if i != j]
-    if kind == "random":
-        rng = np.random.default_rng([seed, generation, 0x15])
-        out = []
-        for i in range(count):
-            j = int(rng.integers(0, count - 1))
-            out.append((i, j + (j >= i)))
-        return out
-    if kind == "edges":
-        return [(int(a), int(b)) for a, b in (edges or [])]
-    raise ValueError(f"islands.topology: unknown {kind!r}")
+    return make(count, seed, generation, edges or [])
+
+
+@TOPOLOGIES.register("ring")
+def ring(count: int, seed: int, generation: int, edges: list) -> list[tuple[int, int]]:
+    """i -> i+1, the last to the first."""
+    return [(i, (i + 1) % count) for i in range(count)]
+
+
+@TOPOLOGIES.register("fully_connected")
+def fully_connected(count: int, seed: int, generation: int, edges: list) -> list[tuple[int, int]]:
+    """Every ordered pair of distinct islands."""
+    return [(i, j) for i in range(count) for j in range(count) if i != j]
+
+
+@TOPOLOGIES.register("random")
+def random_targets(count: int, seed: int, generation: int, edges: list) -> list[tuple[int, int]]:
+    """Each island sends to one other island drawn from a generator seeded by
+    ``(seed, generation)`` (the same on every process)."""
+    rng = np.random.default_rng([seed, generation, 0x15])
+    out = []
+    for i in range(count):
+        j = int(rng.integers(0, count - 1))
+        out.append((i, j + (j >= i)))
+    return out
+
+
+@TOPOLOGIES.register("edges")
+def given_edges(count: int, seed: int, generation: int, edges: list) -> list[tuple[int, int]]:
+    """The job's ``islands.edges``, as given."""
+    return [(int(a), int(b)) for a, b in edges]
 
 
 @dataclass
@@ -58,41 +81,58 @@ class Migrants:
 def choose_emigrants(
     island: int, gen: Generation, k: int, policy: str, rng: np.random.Generator
 ) -> Migrants:
-    """The ``k`` best (``best``) or ``k`` random distinct (``random``) designs of ``gen``."""
-    n = len(gen.fitness)
-    k = min(k, n)
-    if policy == "best":
-        idx = rank_order(gen.fitness)[:k]
-    elif policy == "random":
-        idx = rng.choice(n, size=k, replace=False)
-    else:
-        raise ValueError(f"islands.emigrants: unknown {policy!r}")
+    """The ``k`` emigrants of ``gen`` that the policy registered as ``policy`` chooses."""
+    choose = EMIGRANTS.get(policy)
+    idx = choose(gen.fitness, min(k, len(gen.fitness)), rng)
     return Migrants(
         island, gen.genomes[idx].copy(), gen.evaluation.take(idx), gen.fitness[idx].copy()
     )
 
 
+@EMIGRANTS.register("best")
+def best_emigrants(fitness: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """The ``k`` fittest (ties in population order)."""
+    return rank_order(fitness)[:k]
+
+
+@EMIGRANTS.register("random")
+def random_emigrants(fitness: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """``k`` distinct designs drawn at random."""
+    return rng.choice(len(fitness), size=k, replace=False)
+
+
 def replacement_slots(
     fitness: np.ndarray, incoming: np.ndarray, policy: str, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Which residents are replaced by which incoming migrants.
+    """Which residents are replaced by which incoming migrants, by the policy registered
+    as ``policy``: ``(slots, chosen)``, resident indices and the migrant indices put there."""
+    return REPLACEMENTS.get(policy)(fitness, incoming, rng)
 
-    Returns ``(slots, chosen)``: resident indices and the migrant indices put
-    there. ``worst`` replaces the worst residents; ``random`` random distinct
-    residents; ``if_better`` pairs the best migrants with the worst residents
-    and replaces only where the migrant is fitter.
-    """
+
+@REPLACEMENTS.register("worst")
+def replace_worst(fitness: np.ndarray, incoming: np.ndarray, rng: np.random.Generator):
+    """The best migrants replace the worst residents."""
     k = min(len(incoming), len(fitness))
-    order_in = rank_order(incoming)[:k]  # best migrants first
-    if policy == "worst":
-        return rank_order(fitness)[::-1][:k], order_in
-    if policy == "random":
-        return rng.choice(len(fitness), size=k, replace=False), order_in
-    if policy == "if_better":
-        worst = rank_order(fitness)[::-1][:k]
-        keep = incoming[order_in] > fitness[worst]
-        return worst[keep], order_in[keep]
-    raise ValueError(f"islands.replacement: unknown {policy!r}")
+    return rank_order(fitness)[::-1][:k], rank_order(incoming)[:k]
+
+
+@REPLACEMENTS.register("random")
+def replace_random(fitness: np.ndarray, incoming: np.ndarray, rng: np.random.Generator):
+    """The best migrants replace random distinct residents."""
+    k = min(len(incoming), len(fitness))
+    order_in = rank_order(incoming)[:k]
+    return rng.choice(len(fitness), size=k, replace=False), order_in
+
+
+@REPLACEMENTS.register("if_better")
+def replace_if_better(fitness: np.ndarray, incoming: np.ndarray, rng: np.random.Generator):
+    """The best migrants are paired with the worst residents and replace only the residents
+    they beat."""
+    k = min(len(incoming), len(fitness))
+    order_in = rank_order(incoming)[:k]
+    worst = rank_order(fitness)[::-1][:k]
+    keep = incoming[order_in] > fitness[worst]
+    return worst[keep], order_in[keep]
 
 
 def merge(

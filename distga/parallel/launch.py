@@ -81,8 +81,33 @@ def _fault_hook():
     return fault
 
 
-def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
+def build_problem(spec: dict):
+    """``(problem, None)``, or ``(None, why)`` where this rank cannot build it (a user's
+    class that this rank cannot import, or that fails here only)."""
     from ..problems import make_problem
+
+    try:
+        return make_problem(spec), None
+    except ValueError as e:  # the problem's own one-line message
+        return None, str(e)
+    except Exception:
+        return None, traceback.format_exc().strip().splitlines()[-1]
+
+
+def _built_everywhere(comm, spec: dict):
+    """Rank 0's problem if every rank could build it, else None: rank 0 reports each rank
+    that could not, in one line, and every rank then ends with exit code 1 (no log is
+    made, as nothing ran)."""
+    problem, mine = build_problem(spec)
+    errors = comm.gather(mine, root=0)
+    bad = [(rank, e) for rank, e in enumerate(errors) if e is not None]
+    comm.bcast(not bad, root=0)
+    for rank, e in bad:
+        print(f"distga: error: rank {rank}: {e}", file=sys.stderr, flush=True)
+    return None if bad else problem
+
+
+def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
     from .master_worker import MasterWorkerEvaluator, serve
 
     rank = comm.Get_rank()
@@ -98,11 +123,10 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
         setup = comm.bcast(None, root=0)
         if not setup["ok"]:
             return setup["code"]
-        try:
-            problem = make_problem(setup["spec"])
-        except Exception:
-            traceback.print_exc()
-            comm.Abort(1)
+        problem, error = build_problem(setup["spec"])
+        comm.gather(error, root=0)
+        if not comm.bcast(None, root=0):  # a rank could not build it: rank 0 says why
+            return 1
         if setup["islands"] > 1:
             from .islands_mpi import lead_island, split_islands
 
@@ -130,10 +154,12 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
         comm.bcast({"ok": False, "code": 1}, root=0)
         return 1
     comm.bcast(setup, root=0)
+    problem = _built_everywhere(comm, job.problem_spec())
+    if problem is None:
+        return 1
     evaluator = None
     code = 1
     try:
-        problem = make_problem(job.problem_spec())
         if count > 1:
             from .islands_mpi import MPIRouter, split_islands
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -59,8 +59,36 @@ class Evaluation:
         )
 
 
+@runtime_checkable
+class EvaluationLike(Protocol):
+    """What a user's ``evaluate(X)`` returns for ``n`` designs (``SimpleNamespace`` will do).
+
+    ``objective`` (n,) to minimise and ``constraints`` (n, m), feasible where every
+    constraint <= 0; optional: ``diverged`` (n,) and ``peaks`` (n, p) (``UserProblem``).
+    """
+
+    objective: np.ndarray
+    constraints: np.ndarray
+
+
+@runtime_checkable
+class BasicProblem(Protocol):
+    """The least a user's problem class has (``problem.class``; ``UserProblem`` adds the rest).
+
+    ``names`` of the ``n_var`` variables, their ``lower`` and ``upper`` bounds, and
+    ``evaluate(X)`` for designs ``X`` of shape (n, n_var).
+    """
+
+    names: Sequence[str]
+    lower: np.ndarray
+    upper: np.ndarray
+
+    def evaluate(self, X: np.ndarray) -> EvaluationLike: ...
+
+
+@runtime_checkable
 class Problem(Protocol):
-    """The duck type the GA and evaluators use."""
+    """The full duck type the GA, the cache, the evaluators and the log use."""
 
     names: tuple[str, ...]
     lower: np.ndarray
