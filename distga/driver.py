@@ -25,6 +25,7 @@ from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
 from .problems import Evaluation, make_problem
+from .protocols import Evaluator
 from .runlog import UNFINISHED, RunReader, WriterProcess, repair, writer_process
 from .runlog.hdf5 import pack_rng_state, rng_state_text
 
@@ -104,14 +105,14 @@ class Runner:
     Parameters
     ----------
     job : validated job
-    evaluator : backend with ``analyse``, ``warm_up``, ``take_timing``, ``n_ranks``, ``library``
+    evaluator : the evaluation backend (``distga.protocols.Evaluator``)
     out : run log path
     """
 
     def __init__(
         self,
         job: Job,
-        evaluator,
+        evaluator: Evaluator,
         out: str | Path,
         *,
         quiet: bool = False,

@@ -94,9 +94,11 @@ def test_a_registered_topology_and_replacement_run_an_island_job(tmp_path, regis
     star = registered(
         TOPOLOGIES, "star", lambda count, seed, gen, edges: [(i, 0) for i in range(1, count)]
     )
-    registered(
-        REPLACEMENTS, "first_slots", lambda fit, incoming, rng: (np.arange(len(incoming)), np.arange(len(incoming)))
-    )  # fmt: skip
+
+    def first_slots(fitness, incoming, rng):
+        return np.arange(len(incoming)), np.arange(len(incoming))
+
+    registered(REPLACEMENTS, "first_slots", first_slots)
     assert topology_edges("star", 3) == star(3, 0, 0, []) == [(1, 0), (2, 0)]
     out = tmp_path / "r.h5"
     extra = ["--set", "islands.count=3", "--set", 'islands.topology="star"']
@@ -146,7 +148,7 @@ def test_the_thread_backend_gives_the_serial_history(tmp_path, job):
     with pytest.raises(
         JobError, match='parallel.threads: only read with parallel.backend = "threads"'
     ):
-        job_from_text("[parallel]\nthreads = 2\n")  # fmt: skip
+        job_from_text("[parallel]\nthreads = 2\n")
 
 
 class InThisThread(cf.Executor):

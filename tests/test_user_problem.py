@@ -95,9 +95,14 @@ def test_the_example_interrupted_on_2_ranks_resumes_to_the_uninterrupted_run(tmp
     cmd = mpiexec() + ["-n", "2", sys.executable, "-m", "distga", "run", EXAMPLE]
     env = dict(os.environ, PYTHONUNBUFFERED="1", **ON_PATH)
     p = subprocess.Popen(
-        [*cmd, "--out", str(out), *SLOW], env=env, cwd=REPO, start_new_session=True,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [*cmd, "--out", str(out), *SLOW],
+        env=env,
+        cwd=REPO,
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         assert p.poll() is None, p.communicate()
@@ -127,8 +132,22 @@ def test_the_example_warms_its_cache_from_an_earlier_run(tmp_path):
         assert np.array_equal(ha[0][k], hb[0][k]), k
     assert hb[0]["new_analyses"].sum() == 0 < ha[0]["new_analyses"].sum()
     # another problem's log (other params) cannot warm it
-    assert main(["run", EXAMPLE, "--out", str(tmp_path / "c.h5"), "--quiet",
-                 "--set", "problem.params.bump=0.06", "--warm-cache", str(a)]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "run",
+                EXAMPLE,
+                "--out",
+                str(tmp_path / "c.h5"),
+                "--quiet",
+                "--set",
+                "problem.params.bump=0.06",
+                "--warm-cache",
+                str(a),
+            ]
+        )
+        == 2
+    )
 
 
 BAD = [
@@ -172,11 +191,23 @@ def test_a_class_that_raises_on_some_designs_fails_the_run_cleanly(tmp_path, cap
 def test_a_class_that_raises_on_a_worker_fails_the_run_cleanly(tmp_path):
     out = tmp_path / "r.h5"
     p = run(
-        ["run", _bowl(tmp_path), "--out", str(out), "--quiet",
-         "--set", "problem.params.fail_above=0.9", "--set", "problem.params.fail_on_rank=1",
-         "--set", "parallel.min_parallel_seconds=0"],
-        n=2, env=ON_PATH, timeout=120,
-    )  # fmt: skip
+        [
+            "run",
+            _bowl(tmp_path),
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "problem.params.fail_above=0.9",
+            "--set",
+            "problem.params.fail_on_rank=1",
+            "--set",
+            "parallel.min_parallel_seconds=0",
+        ],
+        n=2,
+        env=ON_PATH,
+        timeout=120,
+    )
     assert p.returncode == 1, p.stderr
     with RunReader(out) as r:
         assert r.status == "failed"
@@ -190,10 +221,21 @@ def test_a_class_that_cannot_be_built_on_a_worker_ends_every_rank(tmp_path):
     out = tmp_path / "r.h5"
     t0 = time.monotonic()
     p = run(
-        ["run", _bowl(tmp_path), "--out", str(out), "--quiet",
-         "--set", "problem.params.build=true", "--set", "problem.params.fail_on_rank=1"],
-        n=2, env=ON_PATH, timeout=120,
-    )  # fmt: skip
+        [
+            "run",
+            _bowl(tmp_path),
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "problem.params.build=true",
+            "--set",
+            "problem.params.fail_on_rank=1",
+        ],
+        n=2,
+        env=ON_PATH,
+        timeout=120,
+    )
     assert p.returncode == 1, p.stderr
     assert time.monotonic() - t0 < 60
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
@@ -250,8 +292,11 @@ def test_a_later_evaluation_of_other_shapes_is_an_error_naming_the_class(monkeyp
         return r
 
     monkeypatch.setattr(user_problems.Bowl, "evaluate", evaluate)
-    with pytest.raises(ValueError, match=r"'user_problems:Bowl': evaluate's constraints has "
-                       r"shape \(1, 2\); expected \(n, 1\)"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"'user_problems:Bowl': evaluate's constraints has "
+        r"shape \(1, 2\); expected \(n, 1\)",
+    ):
         p.evaluate(np.array([[0.1, 0.2]]))
 
 
