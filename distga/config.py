@@ -207,10 +207,7 @@ def _coerce(where: str, key: Key, value: Any) -> Any:
         raise JobError(
             f"{where}: expected {_typename(key.kind)} ({key.allowed_text()}); got {value!r}"
         )
-    if isinstance(key.check, Registry):
-        if value not in key.check:
-            raise JobError(f"{where}: {value!r} is not allowed; allowed: {', '.join(key.check)}")
-    elif isinstance(key.check, tuple):
+    if isinstance(key.check, (tuple, Registry)):  # a registry's names as they are now
         if value not in key.check:
             raise JobError(f"{where}: {value!r} is not allowed; allowed: {', '.join(key.check)}")
     elif key.check is not None and not key.check(value):
