@@ -322,3 +322,18 @@ def test_the_job_keys_class_and_params():
         with pytest.raises(JobError) as e:
             job_from_text(text)
         assert str(e.value).startswith(message), str(e.value)
+
+
+def test_a_class_that_writes_into_its_designs_leaves_the_callers_alone(monkeypatch):
+    import user_problems
+
+    bowl = user_problems.Bowl.evaluate
+
+    def evaluate(self, X):
+        X[:] = 0.0
+        return bowl(self, X)
+
+    monkeypatch.setattr(user_problems.Bowl, "evaluate", evaluate)
+    X = np.full((2, 3), 0.5)
+    UserProblem("user_problems:Bowl", {}).evaluate(X)
+    assert (X == 0.5).all()

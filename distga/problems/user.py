@@ -154,7 +154,8 @@ class UserProblem:
 
     def evaluate(self, X: np.ndarray) -> Evaluation:
         """The ``Evaluation`` of the class's ``evaluate(X)``, checked (module docstring)."""
-        X = check_designs(X, self.names, allow_negative=True)
+        # a copy: a class that writes into its designs must not change the logged ones
+        X = check_designs(X, self.names, allow_negative=True).copy()
         return self._convert(self._call(X), len(X))
 
     def _convert(self, result, n: int) -> Evaluation:
