@@ -162,6 +162,8 @@ def load_run(path, label: str | None = None) -> Run:
 
 def _read_run(r: RunReader, path: Path, label: str | None) -> Run:
     int(r.attrs["seed"])  # what the tables read later: missing is a damaged log
+    pops = [r.population(i) for i in range(r.n_islands)]
+    r.check_sums(pops)  # a corrupted generation is named, not analysed
     return Run(
         path=path,
         label=label or path.stem,
@@ -171,7 +173,7 @@ def _read_run(r: RunReader, path: Path, label: str | None) -> Run:
         generations=r.generations,
         n_islands=r.n_islands,
         status=r.status,
-        pops=[r.population(i) for i in range(r.n_islands)],
+        pops=pops,
         best=r.best(),
     )
 

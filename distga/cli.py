@@ -24,9 +24,12 @@ from .runlog import (
     DAMAGED,
     STALE_SECONDS,
     UNFINISHED,
+    LogInUseError,
     RunLogError,
     RunReader,
     changed_at,
+    lock_path,
+    locked,
     writer_state,
 )
 from .stopflag import StopFlag, launcher_rank
@@ -284,6 +287,7 @@ def _info_lines(path) -> list[str]:
     import json
 
     with RunReader(path) as r:
+        r.check_sums()  # a corrupted generation: one line naming it, exit 2
         names = json.loads(r.attrs["names"])
         analyses = (
             int(r.dataset(0, "new_analyses").sum())
@@ -318,7 +322,18 @@ def _info_lines(path) -> list[str]:
 
 def _wait_for_writer(path: Path, doing: str = "resumed", label: str = "--out") -> None:
     """Wait for a writer process still closing ``path``; refuse one that keeps writing
-    (a run in progress cannot be ``doing``: resumed, or overwritten)."""
+    (a run in progress cannot be ``doing``: resumed, or overwritten).
+
+    The writer's lock first: it is held while a writer lives, whatever a read of the
+    log says (a live log can be misread for a moment; a misread must not let it go)."""
+    deadline = time.monotonic() + WRITER_WAIT_SECONDS
+    while locked(path):
+        if time.monotonic() > deadline:
+            raise UsageError(
+                f"{label} {path}: its writer is still running (it holds the log's lock "
+                f"{lock_path(path)}); a run in progress cannot be {doing}"
+            )
+        time.sleep(0.05)
     try:
         with RunReader(path) as r:
             identity = str(r.attrs.get("writer", ""))
@@ -462,6 +477,9 @@ def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag) -> in
         runner = Runner(job, evaluator, out, **common)
     try:
         result = runner.run(resume=resume)
+    except LogInUseError as e:  # another run took the log after the checks: refused
+        print(f"distga: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("distga: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

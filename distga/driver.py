@@ -326,6 +326,7 @@ def check_warm_log(job: Job, path) -> None:
         raise ValueError('--warm-cache needs cache.scope = "run"')
     with RunReader(path) as r:
         other = job_from_text(r.job, stored=True)
+        r.check_sums()  # a corrupted log would warm the cache with wrong results
     theirs = (other.problem_spec(), other.ga_config().bits_per_variable, other.ga_config().gray)
     mine = (job.problem_spec(), job.ga_config().bits_per_variable, job.ga_config().gray)
     if theirs != mine:

@@ -10,12 +10,14 @@ from .hdf5 import (
     FORMAT_VERSION,
     STATUSES,
     UNFINISHED,
+    LogInUseError,
     RunLogError,
     RunReader,
     RunWriter,
     library_versions,
     repair,
 )
+from .lock import lock_path, locked
 from .service import (
     STALE_SECONDS,
     WriterProcess,
@@ -32,10 +34,13 @@ __all__ = [
     "FORMAT_VERSION",
     "STATUSES",
     "UNFINISHED",
+    "LogInUseError",
     "RunLogError",
     "RunReader",
     "RunWriter",
     "library_versions",
+    "lock_path",
+    "locked",
     "repair",
     "STALE_SECONDS",
     "WriterProcess",

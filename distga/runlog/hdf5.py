@@ -33,17 +33,24 @@ the committed generations into a fresh file and renames it over the old one.
 
 from __future__ import annotations
 
+import ctypes
 import errno
+import functools
 import json
 import os
 import secrets
 import stat
 import struct
 import time
+import zlib
 from pathlib import Path
 
 import h5py
 import numpy as np
+
+from . import checksums
+from .checksums import CHECKSUMS, TIMING_ORDER
+from .lock import LogLock, locked
 
 FORMAT = "distga-run"
 FORMAT_VERSION = 1
@@ -139,6 +146,17 @@ class RunLogError(Exception):
     """A run log that cannot be used: missing, foreign, truncated or inconsistent."""
 
 
+class LogInUseError(RunLogError):
+    """The run log's lock is held: another process is writing it."""
+
+
+def _in_use(path) -> LogInUseError:
+    return LogInUseError(
+        f"{path}: the run log is in use: another run's writer holds its lock; "
+        "a run in progress cannot be replaced or written into"
+    )
+
+
 # what h5py, json and the readers raise on a damaged log (a missing or short dataset or
 # attribute, bytes that do not decode): readers report them as a damaged run log
 DAMAGED = (LookupError, OSError, RuntimeError, ValueError, TypeError)
@@ -223,8 +241,20 @@ class RunWriter:
         # made complete under a temporary name, then put in place: a process killed while it
         # makes the datasets (about 1 s for 200 islands) leaves no half-made log behind
         final = Path(os.path.realpath(self.path))  # through a link, its target, as "w" did
-        tmp = _new_sibling(final, ".creating")
+        self._lock = LogLock(final)  # held until the close: no other run replaces it
+        if not self._lock.acquire():
+            raise _in_use(self.path)
         shapes = (n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks)
+        try:
+            self._make(final, attrs, overwrite, shapes)
+        except BaseException:
+            self._lock.release()
+            raise
+        self.generations = 0
+
+    def _make(self, final: Path, attrs: dict, overwrite: bool, shapes: tuple) -> None:
+        """Make the log complete under a temporary name, then put it in place."""
+        tmp = _new_sibling(final, ".creating")
         try:
             self.f = h5py.File(tmp, "w", libver="latest")
             try:
@@ -241,7 +271,6 @@ class RunWriter:
             if os.path.isfile(tmp):  # nothing half-made left (and nothing else removed)
                 os.unlink(tmp)
             raise
-        self.generations = 0
 
     @classmethod
     def reopen(
@@ -257,6 +286,17 @@ class RunWriter:
         """
         self = cls.__new__(cls)
         self.path = Path(path)
+        self._lock = LogLock(self.path)
+        if not self._lock.acquire():
+            raise _in_use(self.path)
+        try:
+            self._reopen(attrs, n_ranks)
+        except BaseException:
+            self._lock.release()
+            raise
+        return self
+
+    def _reopen(self, attrs: dict | None, n_ranks: int | None) -> None:
         self.f = h5py.File(self.path, "r+", libver="latest")
         self.generations = int(self.f.attrs["generations"])
         for k, v in (attrs or {}).items():
@@ -268,7 +308,6 @@ class RunWriter:
         self._bind()
         self.f.swmr_mode = True
         self._identity = _file_identity(self.path)
-        return self
 
     def _create(
         self, attrs, n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks
@@ -347,6 +386,10 @@ class RunWriter:
             ]
         )
         f.create_dataset("migrations", shape=(0,), maxshape=(None,), chunks=(256,), dtype=mig)
+        k = checksums.width(n_islands)
+        f.create_dataset(
+            CHECKSUMS, shape=(0, k), maxshape=(None, k), chunks=(1, k), dtype=np.uint32
+        )
         self._bind()
         f.flush()
         f.swmr_mode = True
@@ -369,6 +412,16 @@ class RunWriter:
             new = np.zeros((old.shape[0], n_ranks), old.dtype)
             new[:, :width] = old
             t.create_dataset(name, data=new, maxshape=(None, n_ranks), chunks=(1, n_ranks))
+        self._sum_timing_again()
+
+    def _sum_timing_again(self) -> None:
+        """The timing rows' checksums, after their rows were widened with zeros."""
+        if CHECKSUMS not in self.f:
+            return
+        sums, t = self.f[CHECKSUMS], self.f["timing"]
+        n = min(sums.shape[0], t["rank_busy"].shape[0])
+        col = len(self.f["populations"])
+        sums[:n, col] = checksums.rows_crc([t[name] for name in TIMING_ORDER], n)
 
     def _bind(self):
         f = self.f
@@ -383,6 +436,33 @@ class RunWriter:
         self._best = {name: (ds, h5py.h5t.py_create(ds.dtype)) for name, ds in self.best.items()}
         self._marker = None  # opened after the switch to SWMR, which refuses open attributes
         self._last_rows: dict[int, dict] = {}  # island -> its last appended row's fields
+        self._bind_sums()
+
+    def _bind_sums(self) -> None:
+        """The checksum rows (a log of an earlier version has none: none are written)."""
+        f = self.f
+        self._sums = _Rows(f[CHECKSUMS]) if CHECKSUMS in f else None
+        self._pending: dict[int, np.ndarray] = {}  # row -> its checksums, until committed
+        self._mig_total = (0, 0)  # migration records committed, and their CRC-32
+        n = int(f.attrs["generations"])
+        if self._sums is not None and n:
+            last = f[CHECKSUMS][n - 1]
+            k = len(self.pops)
+            self._mig_total = (int(last[k + 2]), int(last[k + 3]))
+
+    def _sum_row(self, row: int) -> np.ndarray:
+        if row not in self._pending:
+            self._pending[row] = np.zeros(self._sums.tail[0], np.uint32)
+        return self._pending[row]
+
+    def _put_sums(self, generations: int) -> None:
+        """Write the checksums of the rows that ``generations`` commits."""
+        count, crc = self._mig_total
+        k = len(self.pops)
+        for row in sorted(r for r in self._pending if r < generations):
+            sums = self._pending.pop(row)
+            sums[k + 2], sums[k + 3] = count, crc
+            self._sums.put(row, sums)
 
     def append_population_packed(self, island: int, row: int, payload: bytes) -> None:
         """Write generation ``row`` (0-based) of population ``island``, its fields packed
@@ -394,15 +474,18 @@ class RunWriter:
                 f"a packed row of population {island} holds {len(payload)} bytes, "
                 f"not the {need} its datasets need"
             )
-        offset, fields = 0, {}
+        offset, fields, stored = 0, {}, {}
         for name in PACKED_ORDER:
             r = rows[name]
             fields[name] = v = np.frombuffer(payload, r.dtype, count=r.count, offset=offset)
             if name == "rng_state":
                 v = np.array([rng_state_text(v.tobytes())], dtype=r.dtype)  # all its bytes
             r.put(row, v)
+            stored[name] = v
             offset += r.count * r.dtype.itemsize
         self._last_rows[island] = fields
+        if self._sums is not None:
+            self._sum_row(row)[island] = checksums.row_crc(stored[n] for n in _PER_GENERATION)
 
     def set_best_from_row(self, island: int, index: int, generation: int, feasible: bool) -> None:
         """``set_best`` with design ``index`` of the population row last appended to
@@ -435,6 +518,7 @@ class RunWriter:
             raise RunLogError(
                 f"timing of {n} ranks, but the log has room for {width} (reopen it with n_ranks)"
             )
+        stored = []
         for name, v in (
             ("rank_busy", timing.busy),
             ("rank_comm", timing.comm),
@@ -444,11 +528,18 @@ class RunWriter:
             if n < width:  # a resumed run on fewer ranks than before
                 v = np.concatenate([v, np.zeros(width - n, t[name].dtype)])
             t[name].put(row, v)
+            stored.append(np.asarray(v, t[name].dtype))
         t["master_overhead"].put(row, master_overhead)
         t["n_ranks"].put(row, n)
+        if self._sums is not None:
+            stored += [np.float64(master_overhead), np.int64(n)]
+            self._sum_row(row)[len(self.pops)] = checksums.row_crc(stored)
 
     def append_migration_rng(self, row: int, state: bytes) -> None:
         self._timing_rows["migration_rng_state"].put(row, state)
+        if self._sums is not None:
+            stored = np.array(state, dtype=f"S{RNG_BYTES}")
+            self._sum_row(row)[len(self.pops) + 1] = checksums.row_crc([stored])
 
     def append_migrations(self, records: list[tuple]) -> None:
         """Append migrations ``(generation, source, target, objective, genome)``."""
@@ -461,6 +552,8 @@ class RunWriter:
         for i, (gen, src, dst, obj, genome) in enumerate(records):
             arr[i] = (gen, src, dst, obj, genome)
         m[start:] = arr
+        count, crc = self._mig_total
+        self._mig_total = (count + len(arr), zlib.crc32(arr, crc))
 
     def set_best(self, **values) -> None:
         for k, v in values.items():
@@ -479,6 +572,8 @@ class RunWriter:
 
     def _mark(self, generations: int) -> None:
         """Flush the rows written so far, then set the marker (not yet flushed)."""
+        if self._sums is not None:
+            self._put_sums(generations)
         self.f.flush()
         if self._marker is None:
             self._marker = h5py.h5a.open(self.f.id, b"generations")
@@ -546,9 +641,12 @@ class RunWriter:
                 for rows in [*self._pop_rows, self._timing_rows]:
                     for r in rows.values():
                         r.trim(self.generations)
+                if self._sums is not None:
+                    self._sums.trim(self.generations)
             finally:
                 self._marker = None
                 self.f.close()
+                self._lock.release()
             self.check_in_place()
 
 
@@ -611,14 +709,9 @@ def _open_read(path) -> h5py.File:
         raise RunLogError(f"{p}: cannot be read (permission denied)")
     if not h5py.is_hdf5(p):
         raise RunLogError(f"{p}: not an HDF5 file (or truncated)")
-    try:  # a plain open checks the file's end; a SWMR open would not (and may hang)
-        h5py.File(p, "r", locking=False).close()
-    except OSError as e:
-        if "truncated" in str(e):
-            raise RunLogError(f"{p}: truncated HDF5 file ({e})") from None
-        # else marked open for writing: a live writer, or a killed one; read it as SWMR
+    _check_end(p)
     try:
-        f = h5py.File(p, "r", swmr=True, locking=False)
+        f = _open_swmr(p)
     except (OSError, RuntimeError, ValueError) as e:
         raise RunLogError(
             f"{p}: cannot be opened as a run log, truncated or corrupt ({e})"
@@ -639,6 +732,58 @@ def _open_read(path) -> h5py.File:
             f"(1..{FORMAT_VERSION}); a newer distga wrote it?"
         )
     return f
+
+
+# A SWMR reader reads a metadata block again while its checksum fails (a writer may be
+# writing it), sleeping 1, 2, 4 ... ns between tries: HDF5's default of 100 tries sleeps
+# for ever on a damaged block. 26 tries sleep 67 ms in all, far longer than a flush.
+SWMR_READ_ATTEMPTS = 26
+TRUNCATED_TRIES = 5  # a live log can look truncated for a moment: looked at this often
+TRUNCATED_PAUSE = 0.02  # seconds between the looks
+
+
+def _check_end(p: Path) -> None:
+    """Raise for a truncated file. A plain open checks the file's end (a SWMR open does
+    not); a live log, being written, can look truncated for a moment, so a log whose
+    writer holds its lock is not judged, and another is looked at again before."""
+    for attempt in range(TRUNCATED_TRIES):
+        try:
+            h5py.File(p, "r", locking=False).close()
+            return
+        except OSError as e:
+            if "truncated" not in str(e):
+                return  # marked open for writing: a live writer, or a killed one
+            if locked(p):
+                return
+            if attempt + 1 == TRUNCATED_TRIES:
+                raise RunLogError(f"{p}: truncated HDF5 file ({e})") from None
+        time.sleep(TRUNCATED_PAUSE)
+
+
+@functools.lru_cache(maxsize=1)
+def _read_attempts_setter():
+    """HDF5's ``H5Pset_metadata_read_attempts`` (h5py does not wrap it), looked up
+    through h5py's own module, linked to the very library h5py uses; None if absent."""
+    try:
+        fn = ctypes.CDLL(h5py.h5p.__file__).H5Pset_metadata_read_attempts
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int64, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+def _open_swmr(p: Path) -> h5py.File:
+    """Open ``p`` read-only as a SWMR reader that gives up on a damaged metadata block
+    within ``SWMR_READ_ATTEMPTS`` tries, instead of for ever."""
+    fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
+    fapl.set_fclose_degree(h5py.h5f.CLOSE_STRONG)
+    fapl.set_file_locking(False, True)
+    setter = _read_attempts_setter()
+    if setter is not None:
+        setter(fapl.id, SWMR_READ_ATTEMPTS)
+    flags = h5py.h5f.ACC_RDONLY | h5py.h5f.ACC_SWMR_READ
+    return h5py.File(h5py.h5f.open(os.fsencode(p), flags, fapl=fapl))
 
 
 class RunReader:
@@ -725,10 +870,12 @@ class RunReader:
 
     def verify(self) -> None:
         """Read everything a resume reads (every committed row, the best design, the
-        RNG states): ``RunLogError`` names a part that a damaged file cannot give."""
+        RNG states): ``RunLogError`` names a part that a damaged file cannot give, or
+        a generation that does not match its checksum."""
         try:
+            pops = []
             for i in range(self.n_islands):
-                self.population(i)
+                pops.append(self.population(i))
                 if self.generations:
                     self.rng_state(i, self.generations)
             self.timing()
@@ -737,8 +884,25 @@ class RunReader:
             if self.n_islands > 1 and self.generations:
                 self.migration_rng_state(self.generations)
             json.loads(self.attrs["names"])
+            self.check_sums(pops)
         except DAMAGED as e:
             raise RunLogError(f"{self.path}: a damaged run log ({type(e).__name__}: {e})") from None
+
+    def check_sums(self, pops: list[dict] | None = None) -> None:
+        """Raise ``RunLogError`` naming the first committed generation whose rows do not
+        match their checksums (a log without checksums, of an earlier version, passes).
+        ``pops``: the populations' rows, if already read (``population(i)``)."""
+        n = self.generations
+        if pops is None and CHECKSUMS in self.f and n:
+            pops = [self.population(i) for i in range(self.n_islands)]
+        bad = checksums.first_bad_part(
+            self.f, n, [[p[k] for k in _PER_GENERATION] for p in pops or []]
+        )
+        if bad is not None:
+            raise RunLogError(
+                f"{self.path}: corrupted: {bad} does not match its checksum "
+                "(bytes changed after it was written)"
+            )
 
     def rng_state(self, island: int, generation: int) -> dict:
         """The RNG state right after ``generation`` (1-based) of ``island``."""
@@ -764,6 +928,16 @@ def repair(path: str | os.PathLike) -> int:
     its writer closed, cut to its committed generations, is left as it is.
     """
     path = Path(os.path.realpath(path))
+    lock = LogLock(path)  # no writer may reopen it while its copy is made and put in place
+    if not lock.acquire():
+        raise _in_use(path)
+    try:
+        return _repair(path)
+    finally:
+        lock.release()
+
+
+def _repair(path: Path) -> int:
     if _closed_clean(path):
         with RunReader(path) as r:
             return r.generations
@@ -789,10 +963,14 @@ def _closed_clean(path: Path) -> bool:
         n = int(f.attrs["generations"])
         groups = [f[f"populations/{i}"] for i in range(int(f.attrs.get("n_islands", 1)))]
         lengths = [ds.shape[0] for g in [*groups, f["timing"]] for ds in g.values()]
-        if "migration_rng_state" in f:
-            lengths.append(f["migration_rng_state"].shape[0])
+        for name in ("migration_rng_state", CHECKSUMS):
+            if name in f:
+                lengths.append(f[name].shape[0])
         m = f["migrations"]
         return set(lengths) <= {n} and (m.shape[0] == 0 or int(m["generation"].max()) <= n)
+
+
+_COPIED = ("populations", "timing", "best", "migrations", "migration_rng_state")
 
 
 def _copy_committed(path: Path, tmp: str) -> int:
@@ -803,7 +981,7 @@ def _copy_committed(path: Path, tmp: str) -> int:
         with h5py.File(tmp, "w", libver="latest") as out:
             for k, v in r.f.attrs.items():
                 out.attrs[k] = v
-            for name in ("populations", "timing", "best", "migrations", "migration_rng_state"):
+            for name in (*_COPIED, CHECKSUMS):
                 if name in r.f:
                     r.f.copy(r.f[name], out, name=name)
             for i in range(r.n_islands):
@@ -811,8 +989,9 @@ def _copy_committed(path: Path, tmp: str) -> int:
                     ds.resize(n, axis=0)
             for ds in out["timing"].values():
                 ds.resize(n, axis=0)
-            if "migration_rng_state" in out:
-                out["migration_rng_state"].resize(n, axis=0)
+            for name in ("migration_rng_state", CHECKSUMS):
+                if name in out:
+                    out[name].resize(n, axis=0)
             m = out["migrations"]
             m.resize(int((m[()]["generation"] <= n).sum()), axis=0)
     return n

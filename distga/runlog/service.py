@@ -50,7 +50,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .hdf5 import PACKED_ORDER, RNG_BYTES, RunLogError
+from .hdf5 import PACKED_ORDER, RNG_BYTES, LogInUseError, RunLogError
 
 _FRAME = struct.Struct("<Q")  # a message's length
 _RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
@@ -390,9 +390,11 @@ class WriterProcess:
             self._waiting -= 1
             self._sent.popleft()
             if answer != _OK:
-                raise RunLogError(
-                    f"writing the run log {self.path} failed:\n{pickle.loads(answer)}"
-                )
+                text = pickle.loads(answer)
+                kind, _, message = text.strip().rpartition("\n")[2].partition(": ")
+                if kind.endswith(".LogInUseError"):  # another run's: one line, no traceback
+                    raise LogInUseError(message)
+                raise RunLogError(f"writing the run log {self.path} failed:\n{text}")
 
     def _dead(self):
         code = self._proc.poll()
