@@ -17,7 +17,7 @@ import numpy as np
 
 from distga.config import Job, job_from_text
 from distga.model.params import ACTIVE_NAMES, LAMBDAS, PASSIVE_NAMES
-from distga.runlog import DAMAGED, RunLogError, RunReader
+from distga.runlog import DAMAGED, RunLogError, RunReader, read_retrying
 
 FINISHED = ("converged", "max_generations", "target_reached")
 
@@ -150,14 +150,18 @@ def load_run(path, label: str | None = None) -> Run:
     readable run log (damaged, or a stored job this version cannot read)."""
     path = Path(path)
     try:
-        with RunReader(path) as r:
-            return _read_run(r, path, label)
+        return read_retrying(path, lambda: _read_one(path, label))
     except RunLogError:
         raise
     except DAMAGED as e:  # a JobError of the stored job too (a ValueError)
         raise RunLogError(
             f"{path}: cannot be read as a run log ({type(e).__name__}: {e})"
         ) from None
+
+
+def _read_one(path: Path, label: str | None) -> Run:
+    with RunReader(path) as r:
+        return _read_run(r, path, label)
 
 
 def _read_run(r: RunReader, path: Path, label: str | None) -> Run:

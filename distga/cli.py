@@ -30,6 +30,7 @@ from .runlog import (
     changed_at,
     lock_path,
     locked,
+    read_retrying,
     writer_state,
 )
 from .stopflag import StopFlag, launcher_rank
@@ -260,7 +261,7 @@ def cmd_info(args) -> int:
     code = 0
     for path in args.run:
         try:
-            lines = _info_lines(path)
+            lines = read_retrying(path, functools.partial(_info_lines, path))
         except RunLogError as e:
             print(f"distga: error: {e}", file=sys.stderr)
             code = EXIT_USAGE

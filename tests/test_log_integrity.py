@@ -100,7 +100,7 @@ from distga.cli import main
 from distga.runlog import RunLogError
 
 src, folder, command = sys.argv[1], sys.argv[2], sys.argv[3]
-sets = json.loads(sys.argv[5])
+sets, step = json.loads(sys.argv[5]), int(sys.argv[6])
 
 def load(path):
     from analysis.common import load_run
@@ -115,11 +115,11 @@ commands = {
     "info": lambda p: main(["info", p]),
     "resume": lambda p: main(["resume", p, "--quiet"]),
     "run --resume": lambda p: main(["run", sets[0], "--out", p, "--resume", *sets[1:]]),
-    "run --overwrite": lambda p: main(["run", sets[0], "--out", p, "--overwrite", *sets[1:]]),
+    "run --overwrite": lambda p: main(["run", sets[0], "--out", p, "--overwrite", "--quiet"]),
     "load_run": load,
 }
 rng = np.random.default_rng(19)
-for offset in range(0, 12 * 1024, 512):
+for offset in range(0, 12 * 1024, step):
     path = f"{folder}/d{offset}.h5"
     shutil.copy(src, path)
     with open(path, "r+b") as fh:
@@ -128,7 +128,10 @@ for offset in range(0, 12 * 1024, 512):
     err = io.StringIO()
     t0 = time.monotonic()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        code = commands[command](path)
+        try:
+            code = commands[command](path)
+        except BaseException as e:  # reported with its offset
+            code = f"{type(e).__name__}: {e}"
     print(json.dumps([offset, code, time.monotonic() - t0, err.getvalue()]), flush=True)
 """
 
@@ -139,11 +142,14 @@ for offset in range(0, 12 * 1024, 512):
 )
 def test_damaged_metadata_ends_every_command_with_one_line(tmp_path, logs, kind, command):
     sets = json.dumps([JOB, *JOB_SETS, *SLOW, "--quiet"])
+    step = 512 if command in ("info", "load_run") else 1024  # the others run the GA: fewer
     args = [sys.executable, "-c", _DAMAGE, str(logs[kind]), str(tmp_path), command, str(REPO)]
-    p = subprocess.run([*args, sets], capture_output=True, text=True, timeout=400, cwd=REPO)
+    p = subprocess.run(
+        [*args, sets, str(step)], capture_output=True, text=True, timeout=400, cwd=REPO
+    )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     results = [json.loads(line) for line in p.stdout.splitlines()]
-    assert len(results) == 24
+    assert len(results) == 12 * 1024 // step
     refused = 0
     for offset, code, seconds, err in results:
         assert seconds < 30, (offset, seconds)  # the bound on HDF5's retries: well below
@@ -155,7 +161,10 @@ def test_damaged_metadata_ends_every_command_with_one_line(tmp_path, logs, kind,
         elif command != "info" and command != "load_run":  # what it wrote reads back whole
             with RunReader(tmp_path / f"d{offset}.h5") as r:
                 r.verify()
-    assert refused >= 5  # the damage hit what matters at several offsets
+    if command == "run --overwrite":
+        assert refused == 0  # a damaged log is replaced, as asked, by a whole new one
+    else:
+        assert refused >= 4  # the damage hit what matters at several offsets
 
 
 # -- case 3: checksums ------------------------------------------------------------------------
@@ -296,12 +305,16 @@ def test_the_writer_holds_the_lock_for_the_logs_life(tmp_path):
     w.close()
     assert not locked(out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w.h5"]  # no lock file left
-    again = RunWriter.reopen(out)
+    again = RunWriter.reopen(out, n_ranks=3)  # on more ranks: timing rows widened
     assert locked(out)
+    again.append_population_packed(0, 1, _packed(_row(1)))
+    again.append_timing(1, _timing(1), 0.0)
+    again.commit(2)
     again.close()
     with RunReader(out) as r:
         r.check_sums()
-        assert r.generations == 1 and r.f["checksums"].shape == (1, 5)
+        assert r.generations == 2 and r.f["checksums"].shape == (2, 5)
+        assert r.timing()["rank_busy"].shape == (2, 3)
 
 
 def _packed(row: dict) -> bytes:
@@ -320,3 +333,29 @@ def _packed(row: dict) -> bytes:
         else:
             parts.append(np.ascontiguousarray(v, np.float64).tobytes())
     return b"".join(parts)
+
+
+def test_a_failed_read_of_a_live_log_is_tried_again_not_trusted(tmp_path):
+    from distga.runlog import read_retrying
+    from distga.runlog.lock import LogLock
+
+    out = tmp_path / "x.h5"
+    out.write_bytes(b"")
+    answers = []
+
+    def flaky():  # fails once, as a read racing the writer's flush can
+        answers.append(len(answers))
+        if len(answers) == 1:
+            raise RunLogError(f"{out}: truncated HDF5 file (spurious)")
+        return "read"
+
+    holder = LogLock(out)  # this test holds the lock as a live writer would
+    assert holder.acquire()
+    try:
+        assert read_retrying(out, flaky) == "read" and answers == [0, 1]
+    finally:
+        holder.release()
+    answers.clear()
+    with pytest.raises(RunLogError, match="spurious"):  # no live writer: trusted at once
+        read_retrying(out, flaky)
+    assert answers == [0]

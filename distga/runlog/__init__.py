@@ -15,6 +15,7 @@ from .hdf5 import (
     RunReader,
     RunWriter,
     library_versions,
+    read_retrying,
     repair,
 )
 from .lock import lock_path, locked
@@ -41,6 +42,7 @@ __all__ = [
     "library_versions",
     "lock_path",
     "locked",
+    "read_retrying",
     "repair",
     "STALE_SECONDS",
     "WriterProcess",

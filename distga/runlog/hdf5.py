@@ -43,7 +43,9 @@ import stat
 import struct
 import time
 import zlib
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import h5py
 import numpy as np
@@ -52,6 +54,7 @@ from . import checksums
 from .checksums import CHECKSUMS, TIMING_ORDER
 from .lock import LogLock, locked
 
+T = TypeVar("T")
 FORMAT = "distga-run"
 FORMAT_VERSION = 1
 STATUSES = ("running", "converged", "max_generations", "target_reached", "interrupted", "failed")
@@ -717,14 +720,13 @@ def _open_read(path) -> h5py.File:
             f"{p}: cannot be opened as a run log, truncated or corrupt ({e})"
         ) from None
     try:
-        fmt = f.attrs.get("format")
-    except (OSError, RuntimeError, ValueError) as e:
+        fmt, version = f.attrs.get("format"), f.attrs.get("format_version")
+    except DAMAGED as e:  # a damaged root group: a KeyError from h5py too
         f.close()
         raise RunLogError(f"{p}: truncated or corrupt HDF5 file ({e})") from None
     if fmt != FORMAT:
         f.close()
         raise RunLogError(f"{p}: not a distga run log (attribute 'format' is not {FORMAT!r})")
-    version = f.attrs.get("format_version")
     if not (isinstance(version, (int, np.integer)) and 1 <= version <= FORMAT_VERSION):
         f.close()
         raise RunLogError(
@@ -784,6 +786,24 @@ def _open_swmr(p: Path) -> h5py.File:
         setter(fapl.id, SWMR_READ_ATTEMPTS)
     flags = h5py.h5f.ACC_RDONLY | h5py.h5f.ACC_SWMR_READ
     return h5py.File(h5py.h5f.open(os.fsencode(p), flags, fapl=fapl))
+
+
+LIVE_TRIES = 5  # a read of a live log that fails is tried this often
+LIVE_PAUSE = 0.1  # seconds between the tries
+
+
+def read_retrying(path: str | os.PathLike, read: Callable[[], T]) -> T:
+    """``read()``, tried again after a pause where it fails on a log whose writer is alive
+    (holds its lock): a live log can be misread for a moment, so such a failure is not
+    trusted until it repeats. A log with no live writer fails at once."""
+    for _ in range(LIVE_TRIES - 1):
+        try:
+            return read()
+        except (RunLogError, *DAMAGED):
+            if not locked(path):
+                raise
+        time.sleep(LIVE_PAUSE)
+    return read()
 
 
 class RunReader:
