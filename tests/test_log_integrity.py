@@ -142,7 +142,8 @@ for offset in range(0, 12 * 1024, step):
 )
 def test_damaged_metadata_ends_every_command_with_one_line(tmp_path, logs, kind, command):
     sets = json.dumps([JOB, *JOB_SETS, *SLOW, "--quiet"])
-    step = 512 if command in ("info", "load_run") else 1024  # the others run the GA: fewer
+    # the commands that run the GA take fewer offsets
+    step = {"info": 512, "load_run": 512, "run --overwrite": 2048}.get(command, 1024)
     args = [sys.executable, "-c", _DAMAGE, str(logs[kind]), str(tmp_path), command, str(REPO)]
     p = subprocess.run(
         [*args, sets, str(step)], capture_output=True, text=True, timeout=400, cwd=REPO

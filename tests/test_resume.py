@@ -71,6 +71,7 @@ def _same_as_reference(path, reference):
     ref, best, status = reference
     with RunReader(path) as r:
         got = r.population()
+        r.check_sums(None)  # a resumed log's checksums hold, on any number of ranks
         assert r.status == status
         for k in FIELDS:
             assert np.array_equal(got[k], ref[k]), k
