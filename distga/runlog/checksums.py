@@ -35,7 +35,9 @@ def row_crc(values) -> int:
     """The CRC-32 of one row: each value's bytes (contiguous arrays as stored), in order."""
     crc = 0
     for v in values:
-        crc = zlib.crc32(np.ascontiguousarray(v), crc)
+        if not (type(v) is np.ndarray and v.flags.c_contiguous):  # most are: no copy
+            v = np.ascontiguousarray(v)
+        crc = zlib.crc32(v, crc)
     return crc
 
 
