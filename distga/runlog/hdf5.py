@@ -17,6 +17,8 @@ Layout (``format`` = "distga-run")::
     /best/                 design, genome, objective, constraints, peaks,
                            generation, population, feasible
     /migrations            (M,) table: generation, source, target, genome, objective
+    /checksums             (G, n_islands + 4) uint32: each generation's CRC-32s
+                           (``checksums``; absent from logs of earlier versions)
 
 File safety. The file is created with ``libver="latest"``, every dataset made
 up front, then switched to SWMR (single writer, multiple readers) mode, all under
@@ -29,6 +31,12 @@ trust only the first ``generations`` rows. Readers open with ``swmr=True``, so
 ``distga info`` reads a running or a killed run. A killed writer leaves the
 superblock marked "open for writing"; ``repair`` (used by ``--resume``) copies
 the committed generations into a fresh file and renames it over the old one.
+
+A writer holds the log's lock (``lock``) from its creation or reopening to its close,
+and ``repair`` holds it while it works: no two processes write one log. Readers
+bound HDF5's retries of a damaged metadata block (``SWMR_READ_ATTEMPTS``), so a
+damaged file is an error, not a hang; ``RunReader.check_sums`` finds rows whose
+bytes changed after they were written.
 """
 
 from __future__ import annotations
