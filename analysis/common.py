@@ -17,7 +17,7 @@ import numpy as np
 
 from distga.config import Job, job_from_text
 from distga.model.params import ACTIVE_NAMES, LAMBDAS, PASSIVE_NAMES
-from distga.runlog import DAMAGED, RunLogError, RunReader
+from distga.runlog import DAMAGED, RunLogError, RunReader, read_retrying
 
 FINISHED = ("converged", "max_generations", "target_reached")
 
@@ -150,8 +150,7 @@ def load_run(path, label: str | None = None) -> Run:
     readable run log (damaged, or a stored job this version cannot read)."""
     path = Path(path)
     try:
-        with RunReader(path) as r:
-            return _read_run(r, path, label)
+        return read_retrying(path, lambda: _read_one(path, label))
     except RunLogError:
         raise
     except DAMAGED as e:  # a JobError of the stored job too (a ValueError)
@@ -160,8 +159,15 @@ def load_run(path, label: str | None = None) -> Run:
         ) from None
 
 
+def _read_one(path: Path, label: str | None) -> Run:
+    with RunReader(path) as r:
+        return _read_run(r, path, label)
+
+
 def _read_run(r: RunReader, path: Path, label: str | None) -> Run:
     int(r.attrs["seed"])  # what the tables read later: missing is a damaged log
+    pops = [r.population(i) for i in range(r.n_islands)]
+    r.check_sums(pops)  # a corrupted generation is named, not analysed
     return Run(
         path=path,
         label=label or path.stem,
@@ -171,7 +177,7 @@ def _read_run(r: RunReader, path: Path, label: str | None) -> Run:
         generations=r.generations,
         n_islands=r.n_islands,
         status=r.status,
-        pops=[r.population(i) for i in range(r.n_islands)],
+        pops=pops,
         best=r.best(),
     )
 
