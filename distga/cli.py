@@ -20,12 +20,15 @@ from pathlib import Path
 
 from .config import TOP_LEVEL, JobError, job_from_text, load_job
 from .driver import EXIT_INTERRUPTED, Runner, summary_lines
+from .evaluators.serial import Stalled
 from .runlog import (
     DAMAGED,
     STALE_SECONDS,
     UNFINISHED,
+    DiskFull,
     RunLogError,
     RunReader,
+    WriterStalled,
     changed_at,
     writer_state,
 )
@@ -465,6 +468,9 @@ def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag) -> in
     except KeyboardInterrupt:
         print("distga: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except (Stalled, WriterStalled, DiskFull) as e:  # one line: what happened, what is kept
+        print(f"distga: error: {e}", file=sys.stderr)
+        return EXIT_INTERRUPTED if getattr(e, "stopping", False) else 1
     except Exception:
         traceback.print_exc()
         return 1

@@ -106,6 +106,20 @@ SCHEMA: dict[str, dict[str, Key]] = {
             "seconds >= 0: smaller batches are analysed on rank 0 alone",
             _between(0, math.inf, hi_open=True),
         ),
+        # a worker (or the log's writer) silent for longer than both ends the run
+        "stall_seconds": Key(
+            float,
+            30.0,
+            "seconds > 0: a worker silent this long (and stall_factor times its task's "
+            "expected time) or a writer this long ends the run",
+            _POS,
+        ),
+        "stall_factor": Key(
+            float,
+            50.0,
+            "a number >= 1: times a worker's expected task time before it counts as stalled",
+            _between(1, math.inf, hi_open=True),
+        ),
     },
     "islands": {
         # a new job may have at most MAX_ISLANDS (_cross_checks); stored ones, up to 10000

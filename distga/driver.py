@@ -228,6 +228,7 @@ class Runner:
         else:
             self.prefill_cache()
             self._create_log(writer, compile_seconds)
+        writer.watch(self.stop_requested, self.job.section("parallel")["stall_seconds"])
         status, reason = "failed", ""
         t_run = time.perf_counter()
         gen = last

@@ -14,6 +14,11 @@ class Interrupted(Exception):
     """The generation in flight was dropped because a stop was requested."""
 
 
+class Stalled(RuntimeError):
+    """A rank the run waits for has not answered in far longer than expected (frozen,
+    swapped out, its node gone): the run ends with its committed generations."""
+
+
 @dataclass
 class RankTiming:
     """Per-rank seconds analysing, communicating and idle, and designs analysed (n_ranks,)."""

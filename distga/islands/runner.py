@@ -231,6 +231,7 @@ class IslandRunner:
         else:
             prefill(self.caches, self.job, self.warm_logs)
             self._create_log(writer, compile_seconds)
+        writer.watch(self.stop_requested, self.job.section("parallel")["stall_seconds"])
         status, reason = "failed", ""
         t_run = time.perf_counter()
         try:  # from here on, whatever goes wrong is the log's status

@@ -143,6 +143,8 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
             evaluator = MasterWorkerEvaluator(
                 problem, comm, *setup["parallel"][:2], min_parallel_seconds=setup["parallel"][2]
             )
+            evaluator.stall_seconds = par["stall_seconds"]
+            evaluator.stall_factor = par["stall_factor"]
             fault = _fault_hook()
             if fault is not None:  # the test hook on rank 0: the master's own failure
                 analyse = evaluator.analyse

@@ -44,6 +44,7 @@ master notices a stop request while it waits.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 import traceback
@@ -53,7 +54,7 @@ from collections.abc import Callable
 import numpy as np
 from mpi4py import MPI
 
-from ..evaluators.serial import Interrupted, RankTiming
+from ..evaluators.serial import Interrupted, RankTiming, Stalled
 from ..problems.base import Evaluation, Problem
 
 TAG_TASK, TAG_STOP, TAG_RESULT, TAG_ERROR = 11, 12, 13, 14
@@ -74,6 +75,15 @@ SENDS_SECONDS = 5.0  # at the close, the longest wait for tasks of a failed batc
 # a batch whose analyses would take less than this runs on the master alone (the job's
 # parallel.min_parallel_seconds; its default)
 MIN_PARALLEL_SECONDS = 0.002
+# a worker that has not answered for max(STALL_SECONDS, STALL_FACTOR x its task's expected
+# seconds) is stalled (frozen, swapped out, its node gone): the run ends (the job's
+# parallel.stall_seconds and parallel.stall_factor; their defaults)
+STALL_SECONDS = 30.0
+STALL_FACTOR = 50.0
+STALL_CHECK_SECONDS = 0.1  # how often the master looks for stalled workers while it waits
+# after a stop request, the longest wait for the workers' tasks in flight: a SIGTERM to
+# a run with a frozen worker still ends it (exit 75) within a scheduler's grace
+STOP_GRACE_SECONDS = 4.0
 
 
 class RemoteError(RuntimeError):
@@ -206,6 +216,9 @@ class MasterWorkerEvaluator:
         # master waits on its block a hundred times a generation)
         self._block_done = threading.Lock()
         self._closed = False
+        self.stall_seconds = STALL_SECONDS
+        self.stall_factor = STALL_FACTOR
+        self.stalled: list[int] = []  # ranks found stalled: the close aborts the job
 
     def warm_up(self) -> float:
         """Compile or load the kernel on every rank; the slowest rank's seconds."""
@@ -262,6 +275,11 @@ class MasterWorkerEvaluator:
         outstanding: dict[int, deque] = {w: deque() for w in range(1, self.n_ranks)}
         # when each worker is expected to have finished every task it holds
         due = dict.fromkeys(outstanding, 0.0)
+        # when each worker's oldest task could start at the latest: it is stalled when it
+        # has not answered that task in far longer than expected (``_check_stalls``)
+        since = dict.fromkeys(outstanding, 0.0)
+        stop_at = None  # when a stop was requested during this batch
+        check_at = time.perf_counter() + STALL_CHECK_SECONDS
         next_row = 0  # dynamic hand-out: designs [next_row, n) are not yet assigned
         static = self.chunking == "static"
         mine: deque = deque()
@@ -324,6 +342,8 @@ class MasterWorkerEvaluator:
             t1 = time.perf_counter()
             comm_s[0] += t1 - t0
             due[worker] = max(due[worker], t1) + expected(worker, chunk)
+            if not outstanding[worker]:
+                since[worker] = t1
             outstanding[worker].append(chunk)
             self.sent += share(c, part)
 
@@ -378,6 +398,7 @@ class MasterWorkerEvaluator:
             place(s, c, part, buf[5:].reshape(c, -1))
             outstanding[src].popleft()
             t1 = time.perf_counter()
+            since[src] = t1
             comm_s[0] += t1 - t0
             # the worker went on with its next task when it sent this result, which may
             # be well before now (this thread sleeps while its block runs): keep the
@@ -416,9 +437,14 @@ class MasterWorkerEvaluator:
                 continue
             if not dropping and self.stop_requested():
                 dropping = True
+                stop_at = time.perf_counter()
                 next_row = n
                 mine.clear()
                 pending.clear()
+            now = time.perf_counter()
+            if now >= check_at:
+                check_at = now + STALL_CHECK_SECONDS
+                self._check_stalls(outstanding, since, expected, now, stop_at)
             if not running:
                 if mine:
                     start(mine.popleft())
@@ -441,7 +467,16 @@ class MasterWorkerEvaluator:
                     self._block_done.release()
                     collect()
             elif any(outstanding.values()):
-                _poll(self.comm, MPI.ANY_SOURCE, MPI.ANY_TAG, status)
+                # bounded: the loop looks for a stop request and for stalled workers
+                _poll(
+                    self.comm,
+                    MPI.ANY_SOURCE,
+                    MPI.ANY_TAG,
+                    status,
+                    give_up=lambda at=check_at, d=dropping: (
+                        time.perf_counter() >= at or (not d and self.stop_requested())
+                    ),
+                )
         # every task's result is in, so every task arrived: this only frees the requests
         MPI.Request.Waitall(self._sends)
         self._sends.clear()
@@ -453,6 +488,33 @@ class MasterWorkerEvaluator:
         t = RankTiming(busy, comm_s, np.maximum(wall - busy - comm_s, 0.0), counts)
         self.timing.add(t)
         return _unpack(rows, self._m, self._p)
+
+    def _check_stalls(self, outstanding, since, expected, now: float, stop_at) -> None:
+        """Raise ``Stalled`` if a worker holding tasks has not answered its oldest in
+        ``max(stall_seconds, stall_factor x`` its expected seconds``)``; after a stop
+        request (at ``stop_at``), ``Interrupted`` once ``STOP_GRACE_SECONDS`` have passed
+        with tasks still out. Either way the close then aborts the job (``stalled``)."""
+        late = []
+        for w, held in outstanding.items():
+            if not held:
+                continue
+            waited = now - since[w]
+            limit = max(self.stall_seconds, self.stall_factor * expected(w, held[0]))
+            if waited > limit or (stop_at is not None and now - stop_at > STOP_GRACE_SECONDS):
+                late.append((world_rank(self.comm, w), waited, limit))
+        if not late:
+            return
+        self.stalled = [rank for rank, _, _ in late]
+        names = ", ".join(f"{rank} (silent for {waited:.1f} s)" for rank, waited, _ in late)
+        if stop_at is not None:
+            raise Interrupted(f"stop requested; rank(s) {names} did not answer (stalled?)")
+        rank, waited, limit = late[0]
+        raise Stalled(
+            f"rank {rank} has not answered its task for {waited:.1f} s (limit {limit:.3g} s: "
+            f"parallel.stall_seconds = {self.stall_seconds:g}, or parallel.stall_factor = "
+            f"{self.stall_factor:g} times its expected time): stalled or frozen; the run "
+            "ends with its last committed generation kept (resume it)"
+        )
 
     def _analyse_here(self, designs: np.ndarray) -> Evaluation:
         """A batch too small to be worth spreading (or a job of one rank): analysed on
@@ -476,6 +538,12 @@ class MasterWorkerEvaluator:
         self._closed = True
         if self._helper is not None:
             self._helper.shutdown(wait=True)
+        if self.stalled:
+            # a frozen rank never takes its stop, and MPI_Finalize would wait for it for
+            # good: the run log is closed by now, so end every rank (exit code kept)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            self.comm.Abort(exit_code or 1)
         msg = np.array([float(exit_code)])
         for w in range(1, self.n_ranks):
             self.comm.Send(msg, dest=w, tag=TAG_STOP)

@@ -10,6 +10,7 @@ from .hdf5 import (
     FORMAT_VERSION,
     STATUSES,
     UNFINISHED,
+    DiskFull,
     RunLogError,
     RunReader,
     RunWriter,
@@ -19,6 +20,7 @@ from .hdf5 import (
 from .service import (
     STALE_SECONDS,
     WriterProcess,
+    WriterStalled,
     changed_at,
     discard_ahead,
     start_ahead,
@@ -28,6 +30,7 @@ from .service import (
 
 __all__ = [
     "DAMAGED",
+    "DiskFull",
     "FORMAT",
     "FORMAT_VERSION",
     "STATUSES",
@@ -39,6 +42,7 @@ __all__ = [
     "repair",
     "STALE_SECONDS",
     "WriterProcess",
+    "WriterStalled",
     "changed_at",
     "discard_ahead",
     "start_ahead",

@@ -139,6 +139,27 @@ class RunLogError(Exception):
     """A run log that cannot be used: missing, foreign, truncated or inconsistent."""
 
 
+class DiskFull(RunLogError):
+    """A write to the run log found no space left on its device (or the quota used up)."""
+
+
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+def no_space(exc: BaseException) -> bool:
+    """Whether ``exc`` is a full device or quota (h5py passes the C errno on, and names
+    it in its message)."""
+    if isinstance(exc, OSError) and exc.errno in _NO_SPACE:
+        return True
+    text = str(exc)
+    return "No space left on device" in text or "Disk quota exceeded" in text
+
+
+def disk_full(path, doing: str) -> DiskFull:
+    """The one-line error for a full device met while ``doing`` something to ``path``."""
+    return DiskFull(f"{path}: no space left on the device {doing}")
+
+
 # what h5py, json and the readers raise on a damaged log (a missing or short dataset or
 # attribute, bytes that do not decode): readers report them as a damaged run log
 DAMAGED = (LookupError, OSError, RuntimeError, ValueError, TypeError)
@@ -767,15 +788,30 @@ def repair(path: str | os.PathLike) -> int:
     if _closed_clean(path):
         with RunReader(path) as r:
             return r.generations
-    tmp = _new_sibling(path, ".repair")
+    try:
+        tmp = _new_sibling(path, ".repair")
+    except OSError as e:
+        if no_space(e):
+            raise _repair_full(path) from None
+        raise
     try:
         n = _copy_committed(path, tmp)
         _put_in_place(tmp, path, overwrite=True)
-    except BaseException:
+    except BaseException as e:
         if os.path.isfile(tmp):  # a full disk: nothing half-written left beside the log
             os.unlink(tmp)
+        if no_space(e):
+            raise _repair_full(path) from None
         raise
     return n
+
+
+def _repair_full(path) -> DiskFull:
+    return disk_full(
+        path,
+        "for the repaired copy of the killed run's log (made beside it); the log is as it "
+        "was: free some space and resume again",
+    )
 
 
 def _closed_clean(path: Path) -> bool:

@@ -50,7 +50,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .hdf5 import PACKED_ORDER, RNG_BYTES, RunLogError
+from .hdf5 import PACKED_ORDER, RNG_BYTES, RunLogError, disk_full, no_space
 
 _FRAME = struct.Struct("<Q")  # a message's length
 _RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
@@ -85,6 +85,10 @@ STALE_SECONDS = 15.0  # a running log unchanged this long has no live writer any
 # at once, the writer too, loses at most those)
 LAG = 8
 LAG_SECONDS = 0.1
+# once ``watch``ed, a writer silent this long after a stop request is given up (ended):
+# a SIGTERM to a run whose writer froze still ends it within a scheduler's grace
+STOP_GRACE_SECONDS = 4.0
+WATCH_SECONDS = 0.1  # how often a watched wait looks at the stop request
 BATCH_FRAMES = 16  # at most this many waiting messages go with one commit
 PIPE_BYTES = 1 << 20  # the pipe to the child (Linux's default limit for a user)
 # the records that only add rows to the generation being committed
@@ -300,6 +304,15 @@ def discard_ahead() -> None:
 atexit.register(discard_ahead)  # runs before _reap (exit handlers run last first)
 
 
+class WriterStalled(RunLogError):
+    """The writer process has not answered in ``stall_seconds`` (or within the grace
+    after a stop request: ``stopping``); it was ended, its committed generations kept."""
+
+    def __init__(self, message: str, stopping: bool) -> None:
+        super().__init__(message)
+        self.stopping = stopping
+
+
 class WriterProcess:
     """A ``RunWriter`` in a child process, with the ``RunWriter`` methods the runners use.
 
@@ -340,6 +353,8 @@ class WriterProcess:
         self._inbox = bytearray()  # answer bytes read but not yet used
         self._closed = False
         self.path = None
+        self.stall_seconds: float | None = None  # ``watch``: the longest wait for an answer
+        self.stop_requested = lambda: False
 
     @property
     def closed(self) -> bool:
@@ -381,7 +396,7 @@ class WriterProcess:
                 len(self._inbox) < _FRAME.size
                 or len(self._inbox) < _FRAME.size + (_FRAME.unpack_from(self._inbox)[0])
             ):
-                chunk = os.read(self._in, 1 << 16)  # usually every pending answer at once
+                chunk = self._receive()  # usually every pending answer at once
                 if not chunk:
                     self._dead()
                 self._inbox += chunk
@@ -390,9 +405,50 @@ class WriterProcess:
             self._waiting -= 1
             self._sent.popleft()
             if answer != _OK:
-                raise RunLogError(
-                    f"writing the run log {self.path} failed:\n{pickle.loads(answer)}"
-                )
+                failure = pickle.loads(answer)
+                if isinstance(failure, RunLogError):  # one line (a full device)
+                    raise failure
+                raise RunLogError(f"writing the run log {self.path} failed:\n{failure}")
+
+    def watch(self, stop_requested, stall_seconds: float) -> None:
+        """Bound every later wait for the writer: one silent for ``stall_seconds`` since
+        the oldest message it has not answered, or for ``STOP_GRACE_SECONDS`` once
+        ``stop_requested()``, is ended and ``WriterStalled`` raised (a frozen writer
+        would otherwise hold the run, and a SIGTERM, for good)."""
+        self.stop_requested = stop_requested
+        self.stall_seconds = stall_seconds
+
+    def _receive(self) -> bytes:
+        """The answer bytes the child has written (at least one), waited for as ``watch``
+        says."""
+        if self.stall_seconds is not None:
+            since = self._sent[0] if self._sent else time.perf_counter()
+            stop_at = None
+            while not _readable(self._in, WATCH_SECONDS):
+                now = time.perf_counter()
+                if stop_at is None and self.stop_requested():
+                    stop_at = now
+                if stop_at is not None and now - stop_at > STOP_GRACE_SECONDS:
+                    self._give_up(now - since, True)
+                if now - since > self.stall_seconds:
+                    self._give_up(now - since, False)
+        return os.read(self._in, 1 << 16)
+
+    def _give_up(self, silent: float, stopping: bool):
+        """End a writer that does not answer (frozen, or stuck in the file system)."""
+        pid = self._proc.pid
+        try:
+            self._proc.kill()
+        except OSError:
+            pass
+        self._let_go()
+        why = "after the stop request" if stopping else "(parallel.stall_seconds)"
+        raise WriterStalled(
+            f"{self.path}: the run log's writer process (pid {pid}) has not answered for "
+            f"{silent:.1f} s {why}; it was ended, and the log keeps its committed "
+            "generations (resume it)",
+            stopping,
+        )
 
     def _dead(self):
         code = self._proc.poll()
@@ -509,6 +565,8 @@ class WriterProcess:
         """Close this end of the pipes; the child's exit (unmapping its libraries takes a
         few milliseconds) is reaped later instead of waited for here."""
         self._closed = True
+        if self._proc in _exiting:  # let go already (a writer given up, then closed)
+            return
         os.close(self._out)
         os.close(self._in)
         _exiting.append(self._proc)
@@ -562,9 +620,42 @@ def _readable(fd: int, seconds: float = 0.0) -> bool:
     return bool(poller.poll(max(0, int(seconds * 1000))))
 
 
+def _failure(exc: BaseException, op: str, args: tuple, writer):
+    """The child's answer to a failed ``op``: its traceback, or for a full device the
+    one-line ``DiskFull`` (a 40-line HDF5 traceback says less)."""
+    if not no_space(exc):
+        return traceback.format_exc()
+    if op == "create":
+        return disk_full(args[0], "to create the run log (nothing was left behind)")
+    path = writer.path if writer is not None else args[0] if op == "reopen" else "run log"
+    return disk_full(
+        path,
+        "to write the run log; it keeps its committed generations: free some space and resume it",
+    )
+
+
+def _quiet_when_full(unraisable) -> None:
+    """``sys.unraisablehook`` of the child: h5py's objects freed after a full device each
+    fail to write their metadata (dozens of tracebacks on standard error); the failure
+    itself has been answered in one line. Anything else goes to the default hook."""
+    if unraisable.exc_value is not None and no_space(unraisable.exc_value):
+        return
+    sys.__unraisablehook__(unraisable)
+
+
+def _quiet_hook(kind, value, tb) -> None:
+    """``sys.excepthook`` of the child: Cython prints the same freed objects' errors
+    through it first (``_quiet_when_full``)."""
+    if not no_space(value):
+        sys.__excepthook__(kind, value, tb)
+
+
 def _serve(rfd: int, wfd: int) -> int:
     """The child's loop: apply each message's records, answer each message."""
     from .hdf5 import RunWriter
+
+    sys.unraisablehook = _quiet_when_full
+    sys.excepthook = _quiet_hook
 
     for name in _IGNORED:
         signal.signal(getattr(signal, name), signal.SIG_IGN)
@@ -641,9 +732,9 @@ def _serve(rfd: int, wfd: int) -> int:
                             w.close()
                     else:
                         getattr(writer, op)(*args, **kwargs)
-                except BaseException:
+                except BaseException as exc:
                     if not failed:
-                        error, failed = traceback.format_exc(), True
+                        error, failed = _failure(exc, op, args, writer), True
                     if commit is not None and writer is not None:  # keep what was complete
                         w, commit = commit, None
                         try:
@@ -657,9 +748,9 @@ def _serve(rfd: int, wfd: int) -> int:
         if commit is not None and writer is not None:
             try:
                 writer.commit(commit)
-            except BaseException:
+            except BaseException as exc:
                 failed = True
-                answers[-1] = pickle.dumps(traceback.format_exc())
+                answers[-1] = pickle.dumps(_failure(exc, "commit", (), writer))
         if answering:
             try:
                 _write_all(wfd, b"".join(_FRAME.pack(len(a)) + a for a in answers))

@@ -1,0 +1,135 @@
+"""A frozen worker rank or a frozen run-log writer (SIGSTOP) ends the run instead of
+holding it for good: exit 1 naming what stalled, or exit 75 on a SIGTERM; the log keeps
+its committed generations and resumes to the uninterrupted run's history."""
+
+import os
+import signal
+import time
+
+import pytest
+from mpi_util import wait_for_writer
+from test_resume import JOB, SLOW, _same_as_reference, _spawn, _wait_generations, reference
+
+from distga.cli import main
+from distga.runlog import RunReader
+
+__all__ = ["reference"]  # the module's fixture, shared
+
+
+def _rank_pid(out, rank: int) -> int:
+    """The pid of MPI rank ``rank`` of the run writing ``out`` (from /proc)."""
+    keys = {f"{v}={rank}".encode() for v in ("PMI_RANK", "OMPI_COMM_WORLD_RANK")}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/cmdline", "rb") as fh:
+                cmd = fh.read()
+            with open(f"/proc/{d}/environ", "rb") as fh:
+                env = set(fh.read().split(b"\0"))
+        except OSError:
+            continue
+        if str(out).encode() in cmd and keys & env:
+            return int(d)
+    raise AssertionError(f"no rank {rank} found for {out}")
+
+
+def _writer_pid(out) -> int:
+    with RunReader(out) as r:
+        return int(str(r.attrs["writer"]).rpartition(":")[2])
+
+
+def _release(pid: int) -> None:
+    """Kill a process this test froze, if the run left it behind."""
+    for sig in (signal.SIGKILL, signal.SIGCONT):
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            return
+
+
+def _resume_matches(out, reference) -> None:
+    assert main(["resume", str(out), "--quiet"]) == 0
+    _same_as_reference(out, reference)
+
+
+def _frozen_run(out, stall: float, n, freeze):
+    """Start the SLOW job with ``parallel.stall_seconds = stall``, freeze the process
+    ``freeze(out)`` names once 3 generations are in; the process and the frozen pid."""
+    args = ["run", JOB, "--out", str(out), *SLOW, "--set", f"parallel.stall_seconds={stall}"]
+    p = _spawn([*args, "--set", "parallel.stall_factor=1"], n=n)
+    _wait_generations(out, 3, p)
+    pid = freeze(out)
+    os.kill(pid, signal.SIGSTOP)
+    return p, pid
+
+
+@pytest.mark.mpi
+def test_a_frozen_worker_ends_the_run_naming_its_rank(tmp_path, reference):
+    out = tmp_path / "w.h5"
+    p, pid = _frozen_run(out, 2, 2, lambda o: _rank_pid(o, 1))
+    try:
+        _, err = p.communicate(timeout=60)
+    finally:
+        _release(pid)
+    assert p.returncode == 1, err
+    assert "rank 1 has not answered" in err and "Traceback" not in err, err
+    with RunReader(out) as r:
+        assert r.status == "failed" and "rank 1" in r.attrs["stop_reason"]
+        assert r.generations >= 3
+    _resume_matches(out, reference)
+
+
+@pytest.mark.mpi
+def test_sigterm_during_a_worker_stall_exits_75_soon(tmp_path, reference):
+    out = tmp_path / "t.h5"
+    p, pid = _frozen_run(out, 600, 2, lambda o: _rank_pid(o, 1))
+    try:
+        time.sleep(1.0)  # the master is waiting for the frozen worker by now
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)  # to mpiexec, which forwards it to the ranks
+        _, err = p.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        _release(pid)
+    assert p.returncode == 75, err
+    assert took < 10, took
+    with RunReader(out) as r:
+        assert r.status == "interrupted" and r.generations >= 3
+    _resume_matches(out, reference)
+
+
+def test_a_frozen_writer_ends_the_run_naming_it(tmp_path, reference):
+    out = tmp_path / "f.h5"
+    p, pid = _frozen_run(out, 2, None, _writer_pid)
+    try:
+        _, err = p.communicate(timeout=60)
+    finally:
+        _release(pid)
+    assert p.returncode == 1, err
+    assert f"writer process (pid {pid}) has not answered" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    wait_for_writer(out)
+    with RunReader(out) as r:
+        assert r.generations >= 3
+    _resume_matches(out, reference)
+
+
+@pytest.mark.parametrize("n", [None, pytest.param(2, marks=pytest.mark.mpi)])
+def test_sigterm_during_a_writer_stall_exits_75_soon(tmp_path, reference, n):
+    out = tmp_path / "s.h5"
+    p, pid = _frozen_run(out, 600, n, _writer_pid)
+    try:
+        time.sleep(1.0)  # rank 0 is waiting for the frozen writer by now
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        _release(pid)
+    assert p.returncode == 75, err
+    assert took < 10, took
+    wait_for_writer(out)
+    with RunReader(out) as r:
+        assert r.generations >= 3
+    _resume_matches(out, reference)
