@@ -176,7 +176,9 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
     try:
         with RunReader(out) as r:
             stored = r.job
-            r.verify()  # a damaged file: one line now, not a traceback after the warm-up
+            # a damaged file: one line now, not a traceback after the warm-up; the rows
+            # read are kept for the resume (read once)
+            r.verify(keep=True)
             unfinished = r.status in UNFINISHED
     except RunLogError as e:
         raise UsageError(f"--resume: {e}") from None

@@ -29,6 +29,8 @@ from .runlog import UNFINISHED, RunReader, WriterProcess, repair, writer_process
 from .runlog.hdf5 import pack_rng_state, rng_state_text
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
+# a resume rebuilds its cache from this many logged generations a call
+RESTORE_BLOCK = 256
 
 
 def versions() -> dict[str, str]:
@@ -391,15 +393,30 @@ def restore_population(
     log (every generation for scope ``run``, the last for ``generation``), its analysis
     count, its RNG stream, and the last generation assessed again."""
     g = reader.generations
-    data = reader.population(island)
+    data = reader.resume_rows(island)
     scope = cached.cache.scope
     if scope != "none":
-        for row in range(0 if scope == "run" else g - 1, g):
-            cached.cache.add_generation(data["genomes"][row], _evaluation(data, row))
+        # generations together (the cache keeps each genome's first row, as one at a time)
+        first = 0 if scope == "run" else g - 1
+        for start in range(first, g, RESTORE_BLOCK):
+            rows = slice(start, min(start + RESTORE_BLOCK, g))
+            cached.cache.add_generation(_flat(data["genomes"][rows]), _evaluations(data, rows))
     cached.total_new = int(data["new_analyses"].sum())
     rng.bit_generator.state = reader.rng_state(island, g)
     return assess(
         g, data["genomes"][g - 1], encoding, _evaluation(data, g - 1), config, fitness_config
+    )
+
+
+def _flat(a: np.ndarray) -> np.ndarray:
+    """Generations x designs x ... as one row a design."""
+    return a.reshape(-1, *a.shape[2:])
+
+
+def _evaluations(data: dict, rows: slice) -> Evaluation:
+    """Generations ``rows`` of a population read from a run log, one row a design."""
+    return Evaluation(
+        *(_flat(data[k][rows]) for k in ("objective", "constraints", "peaks", "diverged"))
     )
 
 

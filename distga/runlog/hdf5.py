@@ -384,12 +384,19 @@ class RunWriter:
         width = t["rank_busy"].shape[1]
         if n_ranks is None or n_ranks <= width:
             return
-        for name in _TIMING:
-            old = t[name][()]
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            olds = {name: read_rows(t[name], t[name].shape[0], fd) for name in _TIMING}
+        finally:
+            os.close(fd)
+        for name, old in olds.items():
             del t[name]
             new = np.zeros((old.shape[0], n_ranks), old.dtype)
             new[:, :width] = old
-            t.create_dataset(name, data=new, maxshape=(None, n_ranks), chunks=(1, n_ranks))
+            # blocks of rows: one chunk a row would be written one at a time (seconds for
+            # a long log); appends go through a selection, as fast
+            chunks = (_Rows.BLOCK, n_ranks)
+            t.create_dataset(name, data=new, maxshape=(None, n_ranks), chunks=chunks)
 
     def _bind(self):
         f = self.f
@@ -622,6 +629,61 @@ def _exists(path) -> FileExistsError:
     return FileExistsError(errno.EEXIST, "the run log exists", str(path))
 
 
+# what a resume reads of each population: every committed row of these (its cache is
+# rebuilt from them) and the total of ``new_analyses``; of the rest only the last RNG state
+RESUME_FIELDS = ("genomes", "objective", "constraints", "peaks", "diverged")
+
+
+def read_rows(ds: h5py.Dataset, stop: int, fd: int | None = None) -> np.ndarray:
+    """Rows ``[0, stop)`` of a dataset of one chunk a row (the generations), in bulk.
+
+    HDF5 reads such a dataset one chunk at a time, some 10-150 us each (a 20,000
+    generation log took seconds a dataset). Here the chunk index is walked once
+    (``chunk_iter``), each chunk's bytes are read from the file ``fd`` as they are, and
+    put in place together, decompressed by a compiled loop where h5py's LZF filter made
+    them. Another filter or layout, or an h5py without ``chunk_iter``, goes through
+    HDF5. Rows never written read as zeros, as HDF5 gives them.
+    """
+    tail = ds.shape[1:]
+    plist = ds.id.get_create_plist()
+    filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+    if (
+        fd is None
+        or stop <= 0
+        or ds.chunks != (1, *tail)
+        or filters not in ([], [h5py.h5z.FILTER_LZF])
+        or not hasattr(ds.id, "chunk_iter")
+    ):
+        return ds[:stop]
+    where: list[tuple[int, int, int, int]] = []
+    ds.id.chunk_iter(
+        lambda c: where.append((c.chunk_offset[0], c.byte_offset, c.size, c.filter_mask))
+    )
+    # row, file offset, size, filter mask of each chunk: contiguous columns (one compiled
+    # version of the loop for every call)
+    at = np.array(where, dtype=np.int64).reshape(-1, 4)
+    rows, offsets, sizes, masks = (np.ascontiguousarray(c) for c in at[at[:, 0] < stop].T)
+    out = np.zeros((stop, *tail), ds.dtype)
+    raw = out.view(np.uint8).reshape(stop, -1)
+    # one read a chunk (a map of the file would fault a page in for each, slower)
+    data = [os.pread(fd, n, at) for at, n in zip(offsets.tolist(), sizes.tolist())]
+    got = np.fromiter(map(len, data), np.int64, len(data))
+    src = np.frombuffer(b"".join(data), np.uint8)
+    if filters:  # LZF: a compiled loop (numba, which the writer process never loads)
+        from ._chunks import gather_rows
+
+        starts = np.concatenate([[0], np.cumsum(got)[:-1]]).astype(np.int64)
+        bad = gather_rows(src, rows, starts, got, (masks & 1) == 0, raw)
+    else:
+        wrong = np.flatnonzero((got != sizes) | (sizes != raw.shape[1]))
+        bad = int(wrong[0]) if len(wrong) else -1
+        if bad < 0:
+            raw[rows] = src.reshape(len(rows), raw.shape[1])
+    if bad >= 0:
+        raise RunLogError(f"{ds.name}: the chunk of row {rows[bad]} cannot be read (damaged)")
+    return out if out.dtype.isnative else out.astype(out.dtype.newbyteorder("="))
+
+
 def _open_read(path) -> h5py.File:
     p = Path(path)
     if not p.exists():
@@ -662,6 +724,11 @@ def _open_read(path) -> h5py.File:
     return f
 
 
+# the rows a ``verify(keep=True)`` read, for the resume that follows in this process:
+# (file version, island) -> rows; ``resume_rows`` takes them (one resume's worth at most)
+_kept: dict[tuple, dict[str, np.ndarray]] = {}
+
+
 class RunReader:
     """Read a run log, finished, running or killed: only committed generations are shown.
 
@@ -672,6 +739,7 @@ class RunReader:
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         self.f = _open_read(self.path)
+        self._fd = None  # the file for ``read_rows``, opened at the first bulk read
         try:
             self.attrs = {k: _plain(v) for k, v in self.f.attrs.items()}
             self.generations = int(self.attrs["generations"])
@@ -698,8 +766,16 @@ class RunReader:
         self.close()
 
     def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
         if self.f.id.valid:
             self.f.close()
+
+    def _rows(self, ds: h5py.Dataset, n: int) -> np.ndarray:
+        if self._fd is None:
+            self._fd = os.open(self.path, os.O_RDONLY)
+        return read_rows(ds, n, self._fd)
 
     def refresh(self) -> int:
         """Re-open the file to see generations committed since; the new count."""
@@ -722,15 +798,32 @@ class RunReader:
     def population(self, island: int = 0, upto: int | None = None) -> dict[str, np.ndarray]:
         g = self.f[f"populations/{island}"]
         n = self.generations if upto is None else min(upto, self.generations)
-        return {name: g[name][:n] for name in _PER_GENERATION}
+        return {name: self._rows(g[name], n) for name in _PER_GENERATION}
 
     def dataset(self, island: int, name: str, upto: int | None = None) -> np.ndarray:
         n = self.generations if upto is None else min(upto, self.generations)
-        return self.f[f"populations/{island}/{name}"][:n]
+        return self._rows(self.f[f"populations/{island}/{name}"], n)
 
     def timing(self) -> dict[str, np.ndarray]:
         n = self.generations
-        return {name: ds[:n] for name, ds in self.f["timing"].items()}
+        return {name: self._rows(ds, n) for name, ds in self.f["timing"].items()}
+
+    def resume_rows(self, island: int = 0) -> dict[str, np.ndarray]:
+        """What a resume reads of population ``island``: every committed row of
+        ``RESUME_FIELDS`` and ``new_analyses``, in bulk. Taken from ``verify(keep=True)``
+        of the same unchanged file in this process if it read them (read once, not twice)."""
+        kept = _kept.pop((self._version(), island), None)
+        if kept is not None:
+            return kept
+        g = self.f[f"populations/{island}"]
+        return {
+            name: self._rows(g[name], self.generations) for name in (*RESUME_FIELDS, "new_analyses")
+        }
+
+    def _version(self) -> tuple:
+        """The file's identity and state (an unchanged file keeps it)."""
+        st = os.stat(self.path)
+        return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, self.generations)
 
     def best(self) -> dict:
         return {k: _plain(v[()]) for k, v in self.f["best"].items()}
@@ -744,21 +837,26 @@ class RunReader:
         raw = self.f["migration_rng_state"][generation - 1]
         return json.loads(raw.rstrip(b"\0").decode())
 
-    def verify(self) -> None:
-        """Read everything a resume reads (every committed row, the best design, the
-        RNG states): ``RunLogError`` names a part that a damaged file cannot give."""
+    def verify(self, keep: bool = False) -> None:
+        """Read everything a resume reads (``resume_rows``, the best design, the RNG
+        states): ``RunLogError`` names a part that a damaged file cannot give. ``keep``:
+        hold the rows read for this process's resume (``resume_rows`` takes them)."""
+        _kept.clear()
         try:
+            version = self._version()
             for i in range(self.n_islands):
-                self.population(i)
+                rows = self.resume_rows(i)
+                if keep:
+                    _kept[version, i] = rows
                 if self.generations:
                     self.rng_state(i, self.generations)
-            self.timing()
             self.best()
             self.migrations()
             if self.n_islands > 1 and self.generations:
                 self.migration_rng_state(self.generations)
             json.loads(self.attrs["names"])
         except DAMAGED as e:
+            _kept.clear()
             raise RunLogError(f"{self.path}: a damaged run log ({type(e).__name__}: {e})") from None
 
     def rng_state(self, island: int, generation: int) -> dict:
