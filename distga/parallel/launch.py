@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import time
 import traceback
 
 _LAUNCHER_VARS = (
@@ -81,6 +82,24 @@ def _fault_hook():
     return fault
 
 
+def send_setup(comm, setup: dict) -> None:
+    """Rank 0: broadcast the job's setup once every rank waits for it (``receive_setup``)."""
+    comm.Ibarrier().Wait()
+    comm.bcast(setup, root=0)
+
+
+def receive_setup(comm) -> dict:
+    """The other ranks: rank 0's setup, waited for with sleeps between tests. A blocking
+    collective would spin a core for as long as rank 0 checks the job, which on a resume
+    reads the log (seconds for a long one) and would have that core to itself."""
+    barrier = comm.Ibarrier()
+    pause = 1e-4
+    while not barrier.Test():
+        time.sleep(pause)
+        pause = min(2 * pause, 0.01)
+    return comm.bcast(None, root=0)
+
+
 def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
     from ..problems import make_problem
     from .master_worker import MasterWorkerEvaluator, serve
@@ -95,7 +114,7 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
         from .._numba_start import start
 
         start()  # while rank 0 checks the job: it would wait for this after the setup
-        setup = comm.bcast(None, root=0)
+        setup = receive_setup(comm)
         if not setup["ok"]:
             return setup["code"]
         try:
@@ -123,13 +142,13 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
         }
     except usage_error as e:
         print(f"distga: error: {e}", file=sys.stderr, flush=True)
-        comm.bcast({"ok": False, "code": 2}, root=0)
+        send_setup(comm, {"ok": False, "code": 2})
         return 2
     except Exception:
         traceback.print_exc()
-        comm.bcast({"ok": False, "code": 1}, root=0)
+        send_setup(comm, {"ok": False, "code": 1})
         return 1
-    comm.bcast(setup, root=0)
+    send_setup(comm, setup)
     evaluator = None
     code = 1
     try:
