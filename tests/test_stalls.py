@@ -4,6 +4,7 @@ its committed generations and resumes to the uninterrupted run's history."""
 
 import os
 import signal
+import subprocess
 import time
 
 import pytest
@@ -39,6 +40,16 @@ def _writer_pid(out) -> int:
         return int(str(r.attrs["writer"]).rpartition(":")[2])
 
 
+def _finish(p, timeout: float = 60):
+    """``p.communicate``; a run still going at ``timeout`` is killed (it hangs) and fails."""
+    try:
+        return p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.communicate()
+        raise AssertionError(f"the run did not end within {timeout} s") from None
+
+
 def _release(pid: int) -> None:
     """Kill a process this test froze, if the run left it behind."""
     for sig in (signal.SIGKILL, signal.SIGCONT):
@@ -69,7 +80,7 @@ def test_a_frozen_worker_ends_the_run_naming_its_rank(tmp_path, reference):
     out = tmp_path / "w.h5"
     p, pid = _frozen_run(out, 2, 2, lambda o: _rank_pid(o, 1))
     try:
-        _, err = p.communicate(timeout=60)
+        _, err = _finish(p)
     finally:
         _release(pid)
     assert p.returncode == 1, err
@@ -88,7 +99,7 @@ def test_sigterm_during_a_worker_stall_exits_75_soon(tmp_path, reference):
         time.sleep(1.0)  # the master is waiting for the frozen worker by now
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)  # to mpiexec, which forwards it to the ranks
-        _, err = p.communicate(timeout=60)
+        _, err = _finish(p)
         took = time.monotonic() - t0
     finally:
         _release(pid)
@@ -103,7 +114,7 @@ def test_a_frozen_writer_ends_the_run_naming_it(tmp_path, reference):
     out = tmp_path / "f.h5"
     p, pid = _frozen_run(out, 2, None, _writer_pid)
     try:
-        _, err = p.communicate(timeout=60)
+        _, err = _finish(p)
     finally:
         _release(pid)
     assert p.returncode == 1, err
@@ -123,7 +134,7 @@ def test_sigterm_during_a_writer_stall_exits_75_soon(tmp_path, reference, n):
         time.sleep(1.0)  # rank 0 is waiting for the frozen writer by now
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
-        _, err = p.communicate(timeout=60)
+        _, err = _finish(p)
         took = time.monotonic() - t0
     finally:
         _release(pid)
