@@ -20,13 +20,16 @@ from pathlib import Path
 
 from .config import TOP_LEVEL, JobError, job_from_text, load_job
 from .driver import EXIT_INTERRUPTED, Runner, summary_lines
+from .evaluators.serial import Stalled
 from .runlog import (
     DAMAGED,
     STALE_SECONDS,
     UNFINISHED,
+    DiskFull,
     LogInUseError,
     RunLogError,
     RunReader,
+    WriterStalled,
     changed_at,
     lock_path,
     locked,
@@ -177,7 +180,9 @@ def _resume_job(out: Path, job_path: str | None, overrides: list[str], seed: int
     try:
         with RunReader(out) as r:
             stored = r.job
-            r.verify()  # a damaged file: one line now, not a traceback after the warm-up
+            # a damaged file: one line now, not a traceback after the warm-up; the rows
+            # read are kept for the resume (read once)
+            r.verify(keep=True)
             unfinished = r.status in UNFINISHED
     except RunLogError as e:
         raise UsageError(f"--resume: {e}") from None
@@ -502,6 +507,9 @@ def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag) -> in
     except KeyboardInterrupt:
         print("distga: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except (Stalled, WriterStalled, DiskFull) as e:  # one line: what happened, what is kept
+        print(f"distga: error: {e}", file=sys.stderr)
+        return EXIT_INTERRUPTED if getattr(e, "stopping", False) else 1
     except Exception:
         traceback.print_exc()
         return 1

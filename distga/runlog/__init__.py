@@ -10,6 +10,7 @@ from .hdf5 import (
     FORMAT_VERSION,
     STATUSES,
     UNFINISHED,
+    DiskFull,
     LogInUseError,
     RunLogError,
     RunReader,
@@ -22,6 +23,7 @@ from .lock import lock_path, locked
 from .service import (
     STALE_SECONDS,
     WriterProcess,
+    WriterStalled,
     changed_at,
     discard_ahead,
     start_ahead,
@@ -31,6 +33,7 @@ from .service import (
 
 __all__ = [
     "DAMAGED",
+    "DiskFull",
     "FORMAT",
     "FORMAT_VERSION",
     "STATUSES",
@@ -46,6 +49,7 @@ __all__ = [
     "repair",
     "STALE_SECONDS",
     "WriterProcess",
+    "WriterStalled",
     "changed_at",
     "discard_ahead",
     "start_ahead",
