@@ -24,6 +24,7 @@ from .runlog import (
     DAMAGED,
     STALE_SECONDS,
     UNFINISHED,
+    LogInUse,
     RunLogError,
     RunReader,
     changed_at,
@@ -269,7 +270,7 @@ def cmd_info(args) -> int:
             continue
         try:  # an error here is the output's, not the file's
             for line in lines:
-                print(line)
+                print_line(line)
             sys.stdout.flush()
         except BrokenPipeError:  # piped into `head`: ends quietly (main)
             raise
@@ -363,11 +364,21 @@ def _silence_stdout() -> None:
     os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
+def print_line(line: str, flush: bool = False) -> None:
+    """Print ``line`` to standard output; what its encoding cannot take (a file name whose
+    bytes are not UTF-8, under a locale whose output is strict UTF-8) is escaped."""
+    try:
+        print(line, flush=flush)
+    except UnicodeEncodeError:  # raised before anything is written
+        encoding = sys.stdout.encoding or "utf-8"
+        print(line.encode(encoding, "backslashreplace").decode(encoding), flush=flush)
+
+
 def say(line: str) -> None:
     """Print a progress or summary line. Output piped into `head` and closed ends the
     printing, not the run: the run goes on quietly to its end and its log."""
     try:
-        print(line, flush=True)
+        print_line(line, flush=True)
     except OSError:  # a closed pipe, a full device (/dev/full): the output only
         _silence_stdout()
 
@@ -465,6 +476,9 @@ def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag) -> in
     except KeyboardInterrupt:
         print("distga: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except LogInUse as e:  # lost a race for --out to another run, which goes on
+        print(f"distga: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except Exception:
         traceback.print_exc()
         return 1

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -333,8 +334,22 @@ def _cross_checks(v: dict, new: bool = True) -> None:
 _TOO_LONG = f"an integer of more than {sys.get_int_max_str_digits()} digits is out of range"
 
 
+def is_utf8(text: str) -> bool:
+    """False for a string with lone surrogates: an argument or file name whose bytes are
+    not UTF-8 (Python keeps them as surrogates), which no run log or TOML text can hold."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def parse_override(text: str) -> tuple[str, str, Any]:
     """``section.key=value`` -> (section, key, value); value parsed as TOML, else a string."""
+    if not is_utf8(text):  # bytes that are not UTF-8 reach Python as lone surrogates
+        raise JobError(
+            f"--set {os.fsencode(text)!r}: is not UTF-8 text; allowed: section.key=value in UTF-8"
+        )
     if "=" not in text:
         raise JobError(f"--set {text!r}: expected section.key=value")
     path, _, value = text.partition("=")
@@ -387,7 +402,9 @@ def load_job(path: str | Path, overrides: list[str] | None = None, seed: int | N
     """Read, override and validate a job file."""
     p = Path(path)
     try:
-        text = p.read_bytes().decode("utf-8")  # TOML is UTF-8, whatever the locale says
+        # TOML is UTF-8, whatever the locale says; a byte-order mark (Windows editors
+        # write one) is not TOML, and is dropped
+        text = p.read_bytes().decode("utf-8-sig")
     except FileNotFoundError:
         raise JobError(f"{p}: job file not found") from None
     except (OSError, UnicodeDecodeError) as e:

@@ -33,7 +33,6 @@ the committed generations into a fresh file and renames it over the old one.
 
 from __future__ import annotations
 
-import errno
 import json
 import os
 import secrets
@@ -137,6 +136,12 @@ def library_versions() -> dict[str, str]:
 
 class RunLogError(Exception):
     """A run log that cannot be used: missing, foreign, truncated or inconsistent."""
+
+
+class LogInUse(RunLogError):
+    """Another process took the run log first: it made the log that this run was to make,
+    or it writes (or repairs) the log that this run was to resume. The other run goes
+    on unharmed; this one is refused, in one line (the command exits 2)."""
 
 
 # what h5py, json and the readers raise on a damaged log (a missing or short dataset or
@@ -597,8 +602,11 @@ def _put_in_place(tmp: str, final: Path, overwrite: bool) -> None:
     os.unlink(tmp)
 
 
-def _exists(path) -> FileExistsError:
-    return FileExistsError(errno.EEXIST, "the run log exists", str(path))
+def _exists(path) -> LogInUse:
+    return LogInUse(
+        f"{path}: the run log exists: another run made it first (that run goes on); this "
+        "one did not start"
+    )
 
 
 def _open_read(path) -> h5py.File:

@@ -19,7 +19,8 @@ feeds it:
 Messages are length-prefixed frames of records, each a code and a length: a
 population row (its fields' buffers in ``hdf5.PACKED_ORDER``), a timing row, the best design as
 its index in a row, a commit, or a pickled ``(op, args, kwargs)`` for the rest;
-the child answers each frame with ``ok`` or a pickled traceback. Writes are queued
+the child answers each frame with ``ok``, a pickled traceback, or a pickled
+``LogInUse`` (another run took the log first: raised as it is, one line). Writes are queued
 and go with the next ``commit`` as one frame (one pipe write a generation).
 ``WriterProcess`` goes on while the child is behind by at most ``LAG`` frames, none
 sent more than ``LAG_SECONDS`` ago, and waits beyond that; a child that fell behind
@@ -50,7 +51,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .hdf5 import PACKED_ORDER, RNG_BYTES, RunLogError
+from .hdf5 import PACKED_ORDER, RNG_BYTES, LogInUse, RunLogError
 
 _FRAME = struct.Struct("<Q")  # a message's length
 _RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
@@ -390,9 +391,10 @@ class WriterProcess:
             self._waiting -= 1
             self._sent.popleft()
             if answer != _OK:
-                raise RunLogError(
-                    f"writing the run log {self.path} failed:\n{pickle.loads(answer)}"
-                )
+                failure = pickle.loads(answer)
+                if isinstance(failure, LogInUse):  # another run's log: its one line
+                    raise failure
+                raise RunLogError(f"writing the run log {self.path} failed:\n{failure}")
 
     def _dead(self):
         code = self._proc.poll()
@@ -562,6 +564,12 @@ def _readable(fd: int, seconds: float = 0.0) -> bool:
     return bool(poller.poll(max(0, int(seconds * 1000))))
 
 
+def _failure(exc: BaseException):
+    """What the child answers for ``exc``: the error itself where it is another run's
+    log (one line for the user), else its traceback."""
+    return exc if isinstance(exc, LogInUse) else traceback.format_exc()
+
+
 def _serve(rfd: int, wfd: int) -> int:
     """The child's loop: apply each message's records, answer each message."""
     from .hdf5 import RunWriter
@@ -641,9 +649,9 @@ def _serve(rfd: int, wfd: int) -> int:
                             w.close()
                     else:
                         getattr(writer, op)(*args, **kwargs)
-                except BaseException:
+                except BaseException as exc:
                     if not failed:
-                        error, failed = traceback.format_exc(), True
+                        error, failed = _failure(exc), True
                     if commit is not None and writer is not None:  # keep what was complete
                         w, commit = commit, None
                         try:
