@@ -47,6 +47,8 @@ distga_run_or_resume() {
     shift 2
     mkdir -p "$(dirname "$out")"
     if [ -f "$out" ]; then
+        # a finished run is left as it is (distga says "already finished"): delete it or
+        # choose another OUT to run it again
         echo "distga: $out exists, resuming it"
         # shellcheck disable=SC2086 # the launcher is a command line, split on purpose
         $DISTGA_LAUNCHER distga run "$job" --out "$out" --resume "$@"
@@ -72,4 +74,30 @@ distga_rank_list() {
     if [ $((n / 2)) -ne "$max" ]; then list="$list $max"; fi
     # shellcheck disable=SC2086 # unquoted: drop the leading space
     echo $list
+}
+
+# distga_np: the MPI process count of a PBS job: the lines of $PBS_NODEFILE, else (Slurm's
+# qsub wrapper sets no PBS variables) the job's task count, else this node's cores.
+distga_np() {
+    if [ -n "${PBS_NODEFILE:-}" ] && [ -r "$PBS_NODEFILE" ]; then
+        wc -l <"$PBS_NODEFILE"
+    else
+        echo "${SLURM_NTASKS:-$(nproc)}"
+    fi
+}
+
+# distga_job_id: the scheduler's job id, without a PBS server name ("777.server" -> 777).
+distga_job_id() {
+    local id=${PBS_JOBID:-${SLURM_JOB_ID:-$$}}
+    echo "${id%%.*}"
+}
+
+# distga_array_index: this array task's index (PBS Pro, Torque or Slurm's qsub wrapper).
+distga_array_index() {
+    local i=${PBS_ARRAY_INDEX:-${PBS_ARRAYID:-${SLURM_ARRAY_TASK_ID:-}}}
+    if [ -z "$i" ]; then
+        echo "jobs/common.sh: not an array task (no PBS_ARRAY_INDEX or SLURM_ARRAY_TASK_ID)" >&2
+        exit 1
+    fi
+    echo "$i"
 }

@@ -122,10 +122,11 @@ class Sandbox:
             "NCPUS": str(NPROCS),
         }
 
-    def run(self, script: str, **env: str) -> subprocess.CompletedProcess:
+    def run(self, script: str, scheduler: str = "", **env: str) -> subprocess.CompletedProcess:
         """Run jobs/SCRIPT as its scheduler would: Slurm starts it in the submit
-        directory, PBS in $HOME (the script itself changes to $PBS_O_WORKDIR)."""
-        pbs = script.startswith("pbs/")
+        directory, PBS in $HOME (the script itself changes to $PBS_O_WORKDIR).
+        ``scheduler``: "slurm" or "pbs" (default: the script's own)."""
+        pbs = (scheduler or ("pbs" if script.startswith("pbs/") else "slurm")) == "pbs"
         full = {**self.base_env, **(self.pbs_env if pbs else self.slurm_env), **env}
         return subprocess.run(
             ["bash", str(self.repo / "jobs" / script)],
@@ -287,7 +288,7 @@ def test_slurm_other_failures_are_not_requeued(box, script):
 
 def test_slurm_seed_array_uses_the_array_index_as_seed(box):
     ok(box.run("slurm/seed-array.sbatch"))
-    out = "runs/paper-active-seed3.h5"
+    out = "runs/paper-active-array-seed3.h5"
     assert box.commands() == [
         ["srun", "distga", "run", "jobs/paper-active.toml", "--out", out, "--seed", "3"]
     ]
@@ -296,16 +297,16 @@ def test_slurm_seed_array_uses_the_array_index_as_seed(box):
     assert box.commands()[0][3:] == [
         "jobs/paper-passive.toml",
         "--out",
-        "runs/paper-passive-seed5.h5",
+        "runs/paper-passive-array-seed5.h5",
         "--seed",
         "5",
     ]
 
 
 def test_slurm_seed_array_resumes_an_existing_output(box):
-    box.touch("runs/paper-active-seed3.h5")
+    box.touch("runs/paper-active-array-seed3.h5")
     ok(box.run("slurm/seed-array.sbatch"))
-    out = "runs/paper-active-seed3.h5"
+    out = "runs/paper-active-array-seed3.h5"
     assert box.commands() == [
         ["srun", "distga", "run", "jobs/paper-active.toml", "--out", out, "--resume"]
         + ["--seed", "3"]
@@ -419,7 +420,7 @@ def test_pbs_sigusr1_before_the_walltime(box):
 
 def test_pbs_seed_array_uses_the_array_index_as_seed(box):
     ok(box.run("pbs/seed-array.pbs", PBS_JOBID="777[3].pbs-server"))
-    out = "runs/paper-active-seed3.h5"
+    out = "runs/paper-active-array-seed3.h5"
     assert box.commands() == [
         ["mpiexec", "-n", str(NPROCS), "distga", "run", "jobs/paper-active.toml"]
         + ["--out", out, "--seed", "3"]
@@ -431,6 +432,50 @@ def test_pbs_seed_array_uses_the_array_index_as_seed(box):
         ["mpiexec", "-n", str(NPROCS), "distga", "run", "jobs/paper-active.toml", "--out", out]
         + ["--resume", "--seed", "3"]
     ]
+
+
+@pytest.mark.parametrize(
+    "paper, array",
+    [
+        ("slurm/paper-run.sbatch", "slurm/seed-array.sbatch"),
+        ("pbs/paper-run.pbs", "pbs/seed-array.pbs"),
+    ],
+)
+def test_an_array_task_never_takes_a_paper_runs_log(box, paper, array):
+    # a paper run of seed 3 finished earlier: array task 3 must not find its log and
+    # resume it as a no-op, but start a log of its own
+    ok(box.run(paper, SEED="3"))
+    (paper_out,) = [c[c.index("--out") + 1] for c in box.commands()]
+    box.touch(paper_out)
+    box.log.unlink()
+    ok(box.run(array))
+    (command,) = box.commands()
+    assert "--resume" not in command
+    assert command[command.index("--out") + 1] == "runs/paper-active-array-seed3.h5"
+
+
+@pytest.mark.parametrize("script", ["paper-run", "seed-array", "strong-scaling", "weak-scaling"])
+def test_pbs_scripts_run_under_slurms_qsub_wrapper(box, script):
+    # Slurm's qsub wrapper starts the job in the submit folder with Slurm's variables and
+    # none of PBS's (no PBS_O_WORKDIR, PBS_NODEFILE, PBS_JOBID or PBS_ARRAY_INDEX)
+    if "scaling" in script:
+        for n in (1, 2, 4, 8):
+            box.touch(f"runs/{script}-{SLURM_JOB_ID}/{script.split('-')[0]}-n{n}.h5")
+    proc = box.run(f"pbs/{script}.pbs", scheduler="slurm")
+    ok(proc)
+    command = box.commands()[0]
+    if "scaling" in script:
+        assert command[command.index("--ranks") + 1 : command.index("--out-dir")] == [
+            "1",
+            "2",
+            "4",
+            "8",
+        ]
+        assert command[command.index("--out-dir") + 1] == f"runs/{script}-{SLURM_JOB_ID}"
+    else:
+        assert command[:3] == ["mpiexec", "-n", str(NPROCS)]
+        assert command[command.index("--seed") + 1] == ("3" if script == "seed-array" else "1")
+    assert (box.repo / "runs").is_dir()
 
 
 @pytest.mark.parametrize("kind", ["strong", "weak"])

@@ -1,6 +1,6 @@
 #!/bin/bash
 # A paper job over seeds 1..20 as a Slurm job array, one run log per seed:
-# runs/<job name>-seed<N>.h5. Submit from the repository root:
+# runs/<job name>-array-seed<N>.h5. Submit from the repository root:
 #   sbatch jobs/slurm/seed-array.sbatch
 #   JOB=jobs/paper-passive.toml sbatch --array=1-50%10 jobs/slurm/seed-array.sbatch
 # ("%10": at most 10 array tasks at a time.) Each array task is a separate job
@@ -25,7 +25,8 @@ source jobs/common.sh
 JOB=${JOB:-jobs/paper-active.toml}
 JOB_NAME=$(basename "$JOB" .toml)
 SEED=$SLURM_ARRAY_TASK_ID
-OUT=runs/${JOB_NAME}-seed${SLURM_ARRAY_TASK_ID}.h5
+# "-array-": never the log of a paper run of the same seed (paper-run.sbatch's OUT)
+OUT=runs/${JOB_NAME}-array-seed${SEED}.h5
 
 DISTGA_LAUNCHER=srun
 rc=0
