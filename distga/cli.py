@@ -1,4 +1,4 @@
-"""The ``distga`` command: ``run``, ``resume``, ``info``, ``bench``.
+"""The ``distga`` command: ``run``, ``resume``, ``info``, ``compile``, ``bench``.
 
 ``mpiexec -n N distga run JOB.toml --out RUN.h5`` runs the GA on rank 0 and
 analyses on every rank; without mpiexec it runs in one process. Input errors
@@ -112,6 +112,18 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--quiet", action="store_true", help="print nothing (as for run)")
     i = sub.add_parser("info", help="summarise a run log (finished, running or killed)")
     i.add_argument("run", nargs="+", help="run log(s)")
+    c = sub.add_parser(
+        "compile",
+        help="fill numba's cache ahead (once after an install, or once a node), so that "
+        "the first run loads the kernels instead of compiling them",
+    )
+    c.add_argument(
+        "jobs",
+        nargs="*",
+        metavar="JOB.toml",
+        help="job files to compile for (default: the paper's job, tournament selection "
+        "and the analytic problem, which cover the jobs shipped)",
+    )
     b = sub.add_parser("bench", help="kernel benchmark: analyses per second per core")
     b.add_argument(
         "--batches",
@@ -409,6 +421,14 @@ def _main(argv: list[str] | None = None, stop: StopFlag | None = None) -> int:
         return 0  # under mpiexec, one copy is enough
     if args.command == "info":
         return cmd_info(args)
+    if args.command == "compile":  # every process: one a node fills a node-local cache
+        from .precompile import run_compile
+
+        try:
+            return run_compile(args.jobs, say=say)
+        except JobError as e:
+            print(f"distga: error: {e}", file=sys.stderr)
+            return EXIT_USAGE
     if args.command == "bench":
         from .bench import run_bench
 
