@@ -199,7 +199,7 @@ class Runner:
 
     # -- the loop ----------------------------------------------------------
     def run(self, resume: bool = False) -> RunResult:
-        return with_writer(lambda writer: self._run(writer, resume))
+        return with_writer(lambda writer: self._run(writer, resume), self.stop_requested)
 
     def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rng = np.random.default_rng(self.job.seed)
@@ -336,10 +336,13 @@ def check_warm_log(job: Job, path) -> None:
         )
 
 
-def with_writer(body: Callable[[WriterProcess], RunResult]) -> RunResult:
+def with_writer(body: Callable[[WriterProcess], RunResult], stop=None) -> RunResult:
     """``body(writer)`` with a run log writer process, closed after it (on an error the
-    child closes the file itself, status ``failed`` unless one was set)."""
+    child closes the file itself, status ``failed`` unless one was set). ``stop``: the
+    run's stop flag; the writer is told of a stop signal (``WriterProcess.note_stop``)."""
     writer = writer_process()  # started ahead, or now: its imports overlap the warm-up
+    if hasattr(stop, "on_stop"):
+        stop.on_stop(writer.note_stop)
     try:
         result = body(writer)
     except BaseException:

@@ -32,6 +32,14 @@ class StopFlag:
     def __init__(self) -> None:
         self.count = 0
         self.first = 0.0
+        self.hooks: list = []  # called once, in the handler, at the first signal
+
+    def on_stop(self, hook) -> None:
+        """Call ``hook()`` at the first signal (now, if it came already); it must be safe
+        in a signal handler and must not raise."""
+        self.hooks.append(hook)
+        if self.count:
+            hook()
 
     def __call__(self) -> bool:
         return self.count > 0
@@ -44,6 +52,8 @@ class StopFlag:
         if self.count > 1:
             os._exit(128 + signum)
         self.first = now
+        for hook in self.hooks:
+            hook()
         if launcher_rank() == 0:  # under mpiexec every rank gets it; rank 0 says so
             print(
                 f"distga: signal {signal.Signals(signum).name}: stopping after this generation",

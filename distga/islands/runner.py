@@ -185,7 +185,7 @@ class IslandRunner:
         return gens, done
 
     def run(self, resume: bool = False) -> RunResult:
-        return with_writer(lambda writer: self._run(writer, resume))
+        return with_writer(lambda writer: self._run(writer, resume), self.stop_requested)
 
     def _stopping(self, done: list, g: int) -> bool:
         """Whether the run stops after generation ``g``."""

@@ -244,10 +244,10 @@ runpy.run_module("distga.runlog", run_name="__main__", alter_sys=True)
 """
 
 
-def _child_command(rfd: int, wfd: int) -> list[str]:
+def _child_command(rfd: int, wfd: int, stopfd: int) -> list[str]:
     package = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     flags = ["-I"] if sys.flags.isolated else []
-    return [sys.executable, *flags, "-c", _CHILD, package, str(rfd), str(wfd)]
+    return [sys.executable, *flags, "-c", _CHILD, package, str(rfd), str(wfd), str(stopfd)]
 
 
 _exiting: list[subprocess.Popen] = []  # closed writers, reaped at the next start or at exit
@@ -317,10 +317,13 @@ class WriterProcess:
         to_child, self._out = (_above_stdio(fd) for fd in os.pipe())
         _widen(self._out)
         self._in, from_child = (_above_stdio(fd) for fd in os.pipe())
+        # a byte on this pipe: a signal asked the run to stop (``note_stop``)
+        stop_child, self._stop = (_above_stdio(fd) for fd in os.pipe())
+        os.set_blocking(self._stop, False)  # written from a signal handler
         try:
             self._proc = subprocess.Popen(
-                _child_command(to_child, from_child),
-                pass_fds=(to_child, from_child),
+                _child_command(to_child, from_child, stop_child),
+                pass_fds=(to_child, from_child, stop_child),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
                 start_new_session=True,
@@ -328,6 +331,7 @@ class WriterProcess:
         finally:
             os.close(to_child)
             os.close(from_child)
+            os.close(stop_child)
         try:  # at once, before its imports: a writer started ahead yields the cores
             os.setpriority(
                 os.PRIO_PROCESS, self._proc.pid, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS
@@ -493,6 +497,18 @@ class WriterProcess:
         """Set the run's status; it goes with the next commit or ``close``."""
         self._call("set_status", status, stop_reason)
 
+    def note_stop(self) -> None:
+        """Tell the child that a signal asked the run to stop (safe in a signal handler):
+        if this process then dies before it closes the log (a launcher that kills the
+        ranks shortly after its SIGTERM, as Open MPI 4.1's does), the child closes the
+        log as ``interrupted``, not ``failed``: its committed generations resume alike."""
+        if self._closed:  # its descriptor may be another file's by now
+            return
+        try:
+            os.write(self._stop, b"s")
+        except OSError:  # a byte is there already
+            pass
+
     def abandon(self) -> None:
         """Close on an error path: never raises (the child closes the file itself)."""
         try:
@@ -513,6 +529,7 @@ class WriterProcess:
         self._closed = True
         os.close(self._out)
         os.close(self._in)
+        os.close(self._stop)
         _exiting.append(self._proc)
 
     def close(self) -> None:
@@ -570,7 +587,27 @@ def _failure(exc: BaseException):
     return exc if isinstance(exc, LogInUse) else traceback.format_exc()
 
 
-def _serve(rfd: int, wfd: int) -> int:
+def _stop_noted(stopfd: int) -> bool:
+    """Whether rank 0 wrote its byte on the stop pipe (an end of file: it did not)."""
+    os.set_blocking(stopfd, False)
+    try:
+        return os.read(stopfd, 1) == b"s"
+    except OSError:  # nothing there, and a writer end still open somewhere
+        return False
+
+
+def _ended_status(stopfd: int | None) -> tuple[str, str]:
+    """The status of a log whose run's process died before it closed it: interrupted if
+    a signal had asked the run to stop (``WriterProcess.note_stop``), else failed."""
+    if stopfd is not None and _stop_noted(stopfd):
+        return "interrupted", (
+            "signal; the run's process ended before it closed the log (killed while it "
+            "stopped, as Open MPI 4.1's launcher does a second after its SIGTERM)"
+        )
+    return "failed", "the run's process ended without closing the log (killed?)"
+
+
+def _serve(rfd: int, wfd: int, stopfd: int | None = None) -> int:
     """The child's loop: apply each message's records, answer each message."""
     from .hdf5 import RunWriter
 
@@ -681,8 +718,8 @@ def _serve(rfd: int, wfd: int) -> int:
     committed = writer.generations
     try:
         if status == "running":
-            writer.set_status("failed", "the run's process ended without closing the log (killed?)")
-            status = "failed"
+            status, reason = _ended_status(stopfd)
+            writer.set_status(status, reason)
     finally:
         writer.close()
     print(
