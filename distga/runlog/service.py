@@ -500,7 +500,7 @@ class WriterProcess:
     def note_stop(self) -> None:
         """Tell the child that a signal asked the run to stop (safe in a signal handler):
         if this process then dies before it closes the log (a launcher that kills the
-        ranks shortly after its SIGTERM, as Open MPI 4.1's does), the child closes the
+        ranks shortly after its SIGTERM, as Open MPI's does), the child closes the
         log as ``interrupted``, not ``failed``: its committed generations resume alike."""
         if self._closed:  # its descriptor may be another file's by now
             return
@@ -602,7 +602,7 @@ def _ended_status(stopfd: int | None) -> tuple[str, str]:
     if stopfd is not None and _stop_noted(stopfd):
         return "interrupted", (
             "signal; the run's process ended before it closed the log (killed while it "
-            "stopped, as Open MPI 4.1's launcher does a second after its SIGTERM)"
+            "stopped: Open MPI's launcher kills the ranks shortly after its SIGTERM)"
         )
     return "failed", "the run's process ended without closing the log (killed?)"
 
