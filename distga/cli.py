@@ -1,4 +1,4 @@
-"""The ``distga`` command: ``run``, ``resume``, ``info``, ``bench``.
+"""The ``distga`` command: ``run``, ``resume``, ``info``, ``compile``, ``bench``.
 
 ``mpiexec -n N distga run JOB.toml --out RUN.h5`` runs the GA on rank 0 and
 analyses on every rank; without mpiexec it runs in one process. Input errors
@@ -26,7 +26,7 @@ from .runlog import (
     STALE_SECONDS,
     UNFINISHED,
     DiskFull,
-    LogInUseError,
+    LogInUse,
     RunLogError,
     RunReader,
     WriterStalled,
@@ -118,6 +118,18 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--quiet", action="store_true", help="print nothing (as for run)")
     i = sub.add_parser("info", help="summarise a run log (finished, running or killed)")
     i.add_argument("run", nargs="+", help="run log(s)")
+    c = sub.add_parser(
+        "compile",
+        help="fill numba's cache ahead (once after an install, or once a node), so that "
+        "the first run loads the kernels instead of compiling them",
+    )
+    c.add_argument(
+        "jobs",
+        nargs="*",
+        metavar="JOB.toml",
+        help="job files to compile for (default: the paper's job, tournament selection "
+        "and the analytic problem, which cover the jobs shipped)",
+    )
     b = sub.add_parser("bench", help="kernel benchmark: analyses per second per core")
     b.add_argument(
         "--batches",
@@ -290,7 +302,7 @@ def cmd_info(args) -> int:
             continue
         try:  # an error here is the output's, not the file's
             for line in lines:
-                print(line)
+                print_line(line)
             sys.stdout.flush()
         except BrokenPipeError:  # piped into `head`: ends quietly (main)
             raise
@@ -393,11 +405,21 @@ def _silence_stdout() -> None:
     os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
+def print_line(line: str, flush: bool = False) -> None:
+    """Print ``line`` to standard output; what its encoding cannot take (a file name whose
+    bytes are not UTF-8, under a locale whose output is strict UTF-8) is escaped."""
+    try:
+        print(line, flush=flush)
+    except UnicodeEncodeError:  # raised before anything is written
+        encoding = sys.stdout.encoding or "utf-8"
+        print(line.encode(encoding, "backslashreplace").decode(encoding), flush=flush)
+
+
 def say(line: str) -> None:
     """Print a progress or summary line. Output piped into `head` and closed ends the
     printing, not the run: the run goes on quietly to its end and its log."""
     try:
-        print(line, flush=True)
+        print_line(line, flush=True)
     except OSError:  # a closed pipe, a full device (/dev/full): the output only
         _silence_stdout()
 
@@ -428,6 +450,14 @@ def _main(argv: list[str] | None = None, stop: StopFlag | None = None) -> int:
         return 0  # under mpiexec, one copy is enough
     if args.command == "info":
         return cmd_info(args)
+    if args.command == "compile":  # every process: one a node fills a node-local cache
+        from .precompile import run_compile
+
+        try:
+            return run_compile(args.jobs, say=say)
+        except JobError as e:
+            print(f"distga: error: {e}", file=sys.stderr)
+            return EXIT_USAGE
     if args.command == "bench":
         from .bench import run_bench
 
@@ -501,12 +531,12 @@ def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag) -> in
         runner = Runner(job, evaluator, out, **common)
     try:
         result = runner.run(resume=resume)
-    except LogInUseError as e:  # another run took the log after the checks: refused
-        print(f"distga: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
     except KeyboardInterrupt:
         print("distga: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except LogInUse as e:  # another run took the log first (made, writes or repairs it)
+        print(f"distga: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except (Stalled, WriterStalled, DiskFull) as e:  # one line: what happened, what is kept
         print(f"distga: error: {e}", file=sys.stderr)
         return EXIT_INTERRUPTED if getattr(e, "stopping", False) else 1

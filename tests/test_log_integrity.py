@@ -15,7 +15,7 @@ import pytest
 from mpi_util import REPO
 
 from distga.cli import main
-from distga.runlog import LogInUseError, RunLogError, RunReader, RunWriter, locked, repair
+from distga.runlog import LogInUse, RunLogError, RunReader, RunWriter, locked, repair
 
 JOB = str(REPO / "jobs" / "paper-active.toml")
 RING = str(REPO / "jobs" / "islands-ring.toml")
@@ -299,9 +299,9 @@ def test_the_writer_holds_the_lock_for_the_logs_life(tmp_path):
     w.append_timing(0, _timing(0), 0.0)
     w.commit(1)
     assert locked(out)
-    with pytest.raises(LogInUseError):
+    with pytest.raises(LogInUse):
         RunWriter(out, {"job": "y"}, **SHAPES, overwrite=True)
-    with pytest.raises(LogInUseError):
+    with pytest.raises(LogInUse):
         repair(out)
     w.close()
     assert not locked(out)

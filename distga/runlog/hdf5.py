@@ -157,12 +157,15 @@ class RunLogError(Exception):
     """A run log that cannot be used: missing, foreign, truncated or inconsistent."""
 
 
-class LogInUseError(RunLogError):
-    """The run log's lock is held: another process is writing it."""
+class LogInUse(RunLogError):
+    """Another process took the run log first: it made the log that this run was to make,
+    or it writes (or repairs) the log that this run was to resume. The other run goes
+    on unharmed; this one is refused, in one line (the command exits 2)."""
 
 
-def _in_use(path) -> LogInUseError:
-    return LogInUseError(
+def _in_use(path) -> LogInUse:
+    """The refusal of a log whose lock another run's writer holds."""
+    return LogInUse(
         f"{path}: the run log is in use: another run's writer holds its lock; "
         "a run in progress cannot be replaced or written into"
     )
@@ -752,8 +755,11 @@ def _put_in_place(tmp: str, final: Path, overwrite: bool) -> None:
     os.unlink(tmp)
 
 
-def _exists(path) -> FileExistsError:
-    return FileExistsError(errno.EEXIST, "the run log exists", str(path))
+def _exists(path) -> LogInUse:
+    return LogInUse(
+        f"{path}: the run log exists: another run made it first (that run goes on); this "
+        "one did not start"
+    )
 
 
 # what a resume reads of each population: every committed row of these (its cache is

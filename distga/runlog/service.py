@@ -19,7 +19,8 @@ feeds it:
 Messages are length-prefixed frames of records, each a code and a length: a
 population row (its fields' buffers in ``hdf5.PACKED_ORDER``), a timing row, the best design as
 its index in a row, a commit, or a pickled ``(op, args, kwargs)`` for the rest;
-the child answers each frame with ``ok`` or a pickled traceback. Writes are queued
+the child answers each frame with ``ok``, a pickled traceback, or a pickled
+``LogInUse`` (another run took the log first: raised as it is, one line). Writes are queued
 and go with the next ``commit`` as one frame (one pipe write a generation).
 ``WriterProcess`` goes on while the child is behind by at most ``LAG`` frames, none
 sent more than ``LAG_SECONDS`` ago, and waits beyond that; a child that fell behind
@@ -50,7 +51,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .hdf5 import PACKED_ORDER, RNG_BYTES, LogInUseError, RunLogError, disk_full, no_space
+from .hdf5 import PACKED_ORDER, RNG_BYTES, LogInUse, RunLogError, disk_full, no_space
 
 _FRAME = struct.Struct("<Q")  # a message's length
 _RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
@@ -247,10 +248,10 @@ runpy.run_module("distga.runlog", run_name="__main__", alter_sys=True)
 """
 
 
-def _child_command(rfd: int, wfd: int) -> list[str]:
+def _child_command(rfd: int, wfd: int, stopfd: int) -> list[str]:
     package = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     flags = ["-I"] if sys.flags.isolated else []
-    return [sys.executable, *flags, "-c", _CHILD, package, str(rfd), str(wfd)]
+    return [sys.executable, *flags, "-c", _CHILD, package, str(rfd), str(wfd), str(stopfd)]
 
 
 _exiting: list[subprocess.Popen] = []  # closed writers, reaped at the next start or at exit
@@ -329,10 +330,13 @@ class WriterProcess:
         to_child, self._out = (_above_stdio(fd) for fd in os.pipe())
         _widen(self._out)
         self._in, from_child = (_above_stdio(fd) for fd in os.pipe())
+        # a byte on this pipe: a signal asked the run to stop (``note_stop``)
+        stop_child, self._stop = (_above_stdio(fd) for fd in os.pipe())
+        os.set_blocking(self._stop, False)  # written from a signal handler
         try:
             self._proc = subprocess.Popen(
-                _child_command(to_child, from_child),
-                pass_fds=(to_child, from_child),
+                _child_command(to_child, from_child, stop_child),
+                pass_fds=(to_child, from_child, stop_child),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
                 start_new_session=True,
@@ -340,6 +344,7 @@ class WriterProcess:
         finally:
             os.close(to_child)
             os.close(from_child)
+            os.close(stop_child)
         try:  # at once, before its imports: a writer started ahead yields the cores
             os.setpriority(
                 os.PRIO_PROCESS, self._proc.pid, os.getpriority(os.PRIO_PROCESS, 0) + NICENESS
@@ -406,11 +411,8 @@ class WriterProcess:
             self._sent.popleft()
             if answer != _OK:
                 failure = pickle.loads(answer)
-                if isinstance(failure, RunLogError):  # one line (a full device)
+                if isinstance(failure, RunLogError):  # one line: a full device, a log in use
                     raise failure
-                kind, _, message = failure.strip().rpartition("\n")[2].partition(": ")
-                if kind.endswith(".LogInUseError"):  # another run's: one line, no traceback
-                    raise LogInUseError(message)
                 raise RunLogError(f"writing the run log {self.path} failed:\n{failure}")
 
     def watch(self, stop_requested, stall_seconds: float) -> None:
@@ -566,6 +568,18 @@ class WriterProcess:
         """Set the run's status; it goes with the next commit or ``close``."""
         self._call("set_status", status, stop_reason)
 
+    def note_stop(self) -> None:
+        """Tell the child that a signal asked the run to stop (safe in a signal handler):
+        if this process then dies before it closes the log (a launcher that kills the
+        ranks shortly after its SIGTERM, as Open MPI's does), the child closes the
+        log as ``interrupted``, not ``failed``: its committed generations resume alike."""
+        if self._closed:  # its descriptor may be another file's by now
+            return
+        try:
+            os.write(self._stop, b"s")
+        except OSError:  # a byte is there already
+            pass
+
     def abandon(self) -> None:
         """Close on an error path: never raises (the child closes the file itself)."""
         try:
@@ -588,6 +602,7 @@ class WriterProcess:
             return
         os.close(self._out)
         os.close(self._in)
+        os.close(self._stop)
         _exiting.append(self._proc)
 
     def close(self) -> None:
@@ -640,8 +655,11 @@ def _readable(fd: int, seconds: float = 0.0) -> bool:
 
 
 def _failure(exc: BaseException, op: str, args: tuple, writer):
-    """The child's answer to a failed ``op``: its traceback, or for a full device the
-    one-line ``DiskFull`` (a 40-line HDF5 traceback says less)."""
+    """The child's answer to a failed ``op``: its traceback; the error itself where it is
+    another run's log (``LogInUse``), and for a full device the one-line ``DiskFull`` (a
+    40-line HDF5 traceback says less)."""
+    if isinstance(exc, LogInUse):
+        return exc
     if not no_space(exc):
         return traceback.format_exc()
     if op == "create":
@@ -669,7 +687,27 @@ def _quiet_hook(kind, value, tb) -> None:
         sys.__excepthook__(kind, value, tb)
 
 
-def _serve(rfd: int, wfd: int) -> int:
+def _stop_noted(stopfd: int) -> bool:
+    """Whether rank 0 wrote its byte on the stop pipe (an end of file: it did not)."""
+    os.set_blocking(stopfd, False)
+    try:
+        return os.read(stopfd, 1) == b"s"
+    except OSError:  # nothing there, and a writer end still open somewhere
+        return False
+
+
+def _ended_status(stopfd: int | None) -> tuple[str, str]:
+    """The status of a log whose run's process died before it closed it: interrupted if
+    a signal had asked the run to stop (``WriterProcess.note_stop``), else failed."""
+    if stopfd is not None and _stop_noted(stopfd):
+        return "interrupted", (
+            "signal; the run's process ended before it closed the log (killed while it "
+            "stopped: Open MPI's launcher kills the ranks shortly after its SIGTERM)"
+        )
+    return "failed", "the run's process ended without closing the log (killed?)"
+
+
+def _serve(rfd: int, wfd: int, stopfd: int | None = None) -> int:
     """The child's loop: apply each message's records, answer each message."""
     from .hdf5 import RunWriter
 
@@ -783,8 +821,8 @@ def _serve(rfd: int, wfd: int) -> int:
     committed = writer.generations
     try:
         if status == "running":
-            writer.set_status("failed", "the run's process ended without closing the log (killed?)")
-            status = "failed"
+            status, reason = _ended_status(stopfd)
+            writer.set_status(status, reason)
     finally:
         writer.close()
     print(
