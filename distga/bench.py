@@ -74,30 +74,50 @@ def measure(batches=(1, 64, 1024), min_seconds: float = 1.0, starts: bool = True
     return out
 
 
+class TimedProblem:
+    """A problem whose ``evaluate`` calls are timed (``seconds``): the analyses of every
+    phase of a run, the hybrid's refinement included."""
+
+    def __init__(self, problem) -> None:
+        self.problem = problem
+        self.seconds = 0.0
+
+    def __getattr__(self, name):
+        return getattr(self.problem, name)
+
+    def evaluate(self, X):
+        t0 = time.perf_counter()
+        try:
+            return self.problem.evaluate(X)
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+
 def run_overhead(job_path: str, runs: int = 9) -> dict:
-    """The paper job's generation loop against its analyses: the non-analysis share.
+    """A job's run (the generation loop, and the hybrid's refinement where it has one)
+    against its analyses: the non-analysis share.
 
     Runs the job ``runs`` times in this process (serial, warm, after one run that warms
     caches up). Each run's loop (from before its first generation to its log closed)
-    and analyses (the kernel's time, ``rank_busy``) give its share of everything else;
-    the median run's figures are returned, with the lowest and the highest share (a
-    shared machine's noise lands in the loop, so single runs scatter).
+    and analyses (the kernel's time, every ``evaluate`` of the problem) give its share of
+    everything else; the median run's figures are returned, with the lowest and the
+    highest share (a shared machine's noise lands in the loop, so single runs scatter).
     """
     from .config import load_job
     from .driver import Runner
     from .evaluators import SerialEvaluator
     from .problems import make_problem
-    from .runlog import RunReader
 
     job = load_job(job_path)
-    ev = SerialEvaluator(make_problem(job.problem_spec()))
+    problem = TimedProblem(make_problem(job.problem_spec()))
+    ev = SerialEvaluator(problem)
     rows = []
     with tempfile.TemporaryDirectory() as d:
         for i in range(runs + 1):
             path = os.path.join(d, f"r{i}.h5")
+            problem.seconds = 0.0
             r = Runner(job, ev, path, quiet=True).run()
-            with RunReader(path) as log:
-                busy = float(log.timing()["rank_busy"].sum())
+            busy = problem.seconds
             if i:
                 rows.append((1.0 - busy / r.seconds, r.seconds, busy, r.generations))
     rows.sort()
@@ -213,11 +233,14 @@ def run_bench(batches, min_seconds: float) -> int:
         f"process start to first result: cold {r['cold_start']:.2f} s (empty numba cache), "
         f"warm {r['warm_start']:.2f} s"
     )
-    job = os.path.join(os.path.dirname(os.path.dirname(__file__)), "jobs", "paper-active.toml")
-    if os.path.exists(job):  # a source checkout: the GA, cache and log overhead too
+    jobs = os.path.join(os.path.dirname(os.path.dirname(__file__)), "jobs")
+    for name in ("paper-active", "hybrid-active"):
+        job = os.path.join(jobs, f"{name}.toml")
+        if not os.path.exists(job):  # a source checkout: the GA, cache and log overhead too
+            continue
         o = run_overhead(job)
         print(
-            f"paper job, serial, median of {o['runs']} runs: generation loop {o['loop']:.3f} s, "
+            f"{name} job, serial, median of {o['runs']} runs: run {o['loop']:.3f} s, "
             f"analyses {o['analysis']:.3f} s, everything else {100 * o['share']:.1f} % "
             f"({1e6 * o['per_generation']:.0f} us a generation; "
             f"{100 * o['share_low']:.1f}-{100 * o['share_high']:.1f} % over the runs)"

@@ -39,42 +39,45 @@ class EliteArchive:
     from every better one in some variable (Chebyshev distance on the grid).
 
     ``add(levels, objective, constraints)`` takes a generation; ``elites()`` gives the
-    archive best first as (levels, objective, constraints). The archive keeps a wider
-    pool (``size * 8``) so that distinctness is judged against the best seen.
+    archive best first as (levels, objective, constraints), chosen from every feasible
+    design seen (a narrower pool would hold only the neighbours of the best).
     """
 
     def __init__(self, size: int, min_distance: int) -> None:
         self.size = size
         self.min_distance = min_distance
-        self.pool = 4096
-        self.levels = np.zeros((0, 0), np.int64)
-        self.objective = np.zeros(0)
-        self.constraints = np.zeros((0, 0))
+        self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def add(self, levels: np.ndarray, objective: np.ndarray, constraints: np.ndarray) -> None:
+        """Take a generation's designs (the feasible ones are kept)."""
         feasible = violation(constraints) <= 0
-        if self.levels.size == 0:
-            self.levels = np.zeros((0, levels.shape[1]), np.int64)
-            self.constraints = np.zeros((0, constraints.shape[1]))
-        L = np.vstack([self.levels, np.asarray(levels, np.int64)[feasible]])
-        f = np.concatenate([self.objective, np.asarray(objective, np.float64)[feasible]])
-        g = np.vstack([self.constraints, np.asarray(constraints, np.float64)[feasible]])
-        _, first = np.unique(L, axis=0, return_index=True)  # one row a design
+        self.parts.append(
+            (
+                np.asarray(levels, np.int64)[feasible],
+                np.asarray(objective, np.float64)[feasible],
+                np.asarray(constraints, np.float64)[feasible],
+            )
+        )
+
+    def _pool(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every feasible design seen once (its first evaluation), best first."""
+        L = np.vstack([p[0] for p in self.parts])
+        f = np.concatenate([p[1] for p in self.parts])
+        g = np.vstack([p[2] for p in self.parts])
+        _, first = np.unique(L, axis=0, return_index=True)
         keep = np.sort(first)
-        keep = keep[rank(f[keep], g[keep])][: self.pool]
-        self.levels, self.objective, self.constraints = L[keep], f[keep], g[keep]
+        keep = keep[rank(f[keep], g[keep])]
+        return L[keep], f[keep], g[keep]
 
     def elites(self) -> list[tuple[np.ndarray, float, np.ndarray]]:
+        """The archive, best first, as (levels, objective, constraints)."""
+        if not self.parts or not sum(len(p[1]) for p in self.parts):
+            return []
+        L, f, g = self._pool()
         chosen: list[int] = []
-        for i in range(len(self.objective)):
-            far = all(
-                np.abs(self.levels[i] - self.levels[j]).max() >= self.min_distance for j in chosen
-            )
-            if far:
+        for i in range(len(f)):
+            if all(np.abs(L[i] - L[j]).max() >= self.min_distance for j in chosen):
                 chosen.append(i)
             if len(chosen) == self.size:
                 break
-        return [
-            (self.levels[i].copy(), float(self.objective[i]), self.constraints[i].copy())
-            for i in chosen
-        ]
+        return [(L[i].copy(), float(f[i]), g[i].copy()) for i in chosen]
