@@ -24,7 +24,7 @@ def test_decoding_levels_follow_model_md():
     enc = Encoding(p.lower, p.upper, 6)
     levels = np.array([[3, 0, 0, 0, 60, 0, 0, 63]])
     x = enc.decode(enc.genomes(levels))
-    # MODEL.md's examples, as the paper prints them (rounded to about four digits)
+    # docs/model.md's examples, as the paper prints them (rounded to about four digits)
     assert abs(x[0, 0] - 12510) < 2 and abs(x[0, 4] - 133847) < 1
     assert x[0, 1] == p.lower[1] and x[0, 7] == p.upper[7]
     np.testing.assert_allclose(x[0], p.lower + (p.upper - p.lower) * levels[0] / 63)

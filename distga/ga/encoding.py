@@ -2,7 +2,7 @@
 
 A genome is a row of ``n_var * bits`` sites (uint8 0/1), most significant bit
 first in each variable. Variable ``i`` takes one of ``2**bits`` evenly spaced
-levels ``x = lower + (upper - lower) * level / (2**bits - 1)`` (MODEL.md).
+levels ``x = lower + (upper - lower) * level / (2**bits - 1)`` (docs/model.md).
 With Gray coding the sites hold the reflected Gray code of the level.
 """
 

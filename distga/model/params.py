@@ -1,6 +1,6 @@
 """Fixed parameters of the seed paper's half-car model (SI units).
 
-Everything here follows ``MODEL.md`` (the resolved reading of Baumal, McPhee and
+Everything here follows ``docs/model.md`` (the resolved reading of Baumal, McPhee and
 Calamai, 1998). Coordinates are ordered ``q = (q1, q2, q3, q4, q5)``:
 seat vertical [m], body vertical at its centre of mass [m], rear wheel vertical [m],
 front wheel vertical [m], body pitch [rad]. The state is ``y = (q, q')``.

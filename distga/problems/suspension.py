@@ -51,7 +51,7 @@ _LIMITS = np.array(
 
 
 class SuspensionProblem:
-    """Minimise the peak seat acceleration over both road profiles (MODEL.md).
+    """Minimise the peak seat acceleration over both road profiles (docs/model.md).
 
     Parameters
     ----------
