@@ -28,6 +28,7 @@ SCOPES = ("none", "generation", "run")
 
 def main() -> None:
     args = parser(__doc__).parse_args()
+    plt = pyplot()
     groups: dict[str, dict] = {}
     for run in load_runs(args.runs):
         if run.status not in FINISHED:  # its history is cut short: no fair comparison
@@ -66,7 +67,6 @@ def main() -> None:
     write_text(out / "cache_effect.md", text)
     write_csv(out / "cache_effect.csv", header, rows)
 
-    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.8))
     labels = list(dict.fromkeys(r[0] for r in rows))
     for ax, col, name in ((axes[0], 6, "analyses"), (axes[1], 7, "wall time")):

@@ -295,10 +295,20 @@ def positive_int(text: str) -> int:
     return v
 
 
-def pyplot():
-    """matplotlib.pyplot on the Agg backend (no display needed)."""
-    import matplotlib
+PLOTS_INSTALL = "pip install -e '.[plots]' (from the repository root) or pip install matplotlib"
 
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display needed). Without matplotlib: one
+    line saying how to install it, exit 2 (the figures' scripts call this first)."""
+    try:
+        import matplotlib
+    except ModuleNotFoundError as e:
+        print(
+            f"error: the figures need matplotlib ({e}); install it with: {PLOTS_INSTALL}",
+            file=sys.stderr,
+        )
+        raise SystemExit(2) from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

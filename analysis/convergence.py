@@ -15,8 +15,8 @@ def main() -> None:
     p.add_argument("--spread", action="store_true", help="population median and 10-90 %% band")
     p.add_argument("--linear", action="store_true", help="linear f axis (default: log)")
     args = p.parse_args()
-    out = out_dir(args.out)
     plt = pyplot()
+    out = out_dir(args.out)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     rows = []
     for run in load_runs(args.runs):

@@ -19,8 +19,8 @@ def mean_hamming(genomes: np.ndarray) -> np.ndarray:
 
 def main() -> None:
     args = parser(__doc__).parse_args()
-    out = out_dir(args.out)
     plt = pyplot()
+    out = out_dir(args.out)
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     rows, stops = [], set()
     for run in load_runs(args.runs):

@@ -1,4 +1,4 @@
-"""Regenerate the README's figures and tables into analysis/figures/ (one command).
+"""Regenerate the figures and tables of docs/paper.md into analysis/figures/ (one command).
 
     python analysis/make_figures.py            # from the repository root, a few minutes
 
@@ -16,7 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from common import load_runs, positive_int
+from common import load_runs, positive_int, pyplot
 
 REPO = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
@@ -42,6 +42,7 @@ def main() -> None:
     p.add_argument("--runs-dir", type=Path, default=REPO / "runs" / "figures")
     p.add_argument("--out", type=Path, default=HERE / "figures", help="figures and tables")
     args = p.parse_args()
+    pyplot()  # the figures' scripts need matplotlib: say so before the study, not after it
     extra = ["--ranks", args.ranks, *(f"--set={s}" for s in args.set)]
     extra += ["--overwrite"] if args.overwrite else []
     study = args.runs_dir / "study"

@@ -22,6 +22,7 @@ from distga.runlog import RunReader
 def main(argv=None) -> int:
     p = parser(__doc__)
     args = p.parse_args(argv)
+    plt = pyplot()
     if len(args.runs) != 1:
         sys.exit("error: give one island run")
     (run,) = load_runs(args.runs)
@@ -31,7 +32,6 @@ def main(argv=None) -> int:
         mig = r.migrations()
     mig = mig[mig["generation"] <= run.generations]
     out = out_dir(args.out)
-    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     for i, pop in enumerate(run.pops):
         f, _ = best_track(pop)

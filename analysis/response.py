@@ -18,8 +18,8 @@ from distga.problems.suspension import steps_of
 
 def main() -> None:
     args = parser(__doc__).parse_args()
-    out = out_dir(args.out)
     plt = pyplot()
+    out = out_dir(args.out)
     fig, ax = plt.subplots(figsize=(7, 4))
     rows = []
     for run in load_runs(args.runs):

@@ -19,22 +19,18 @@ import subprocess
 import sys
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from common import mpiexec, out_dir, pyplot
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from common import mpiexec, out_dir  # noqa: E402
-
-from distga.config import job_from_text  # noqa: E402
-from distga.perfmodel import (  # noqa: E402
+from distga.config import job_from_text
+from distga.perfmodel import (
     Figures,
     amdahl_fit,
     amdahl_speedup,
     efficiency,
     master_bound_ranks,
 )
-from distga.runlog import RunLogError, RunReader  # noqa: E402
+from distga.runlog import RunLogError, RunReader
 
 PREDICT = (16, 64, 256, 1024)
 
@@ -115,6 +111,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--title", default="")
     args = ap.parse_args(argv)
+    plt = pyplot()
     rows = load(args.runs)
     out_dir(args.out)
     ranks = np.array([r["ranks"] for r in rows])

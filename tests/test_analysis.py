@@ -489,3 +489,47 @@ def test_scripts_refuse_damaged_logs_twins_and_bad_output_folders_in_one_line(ma
         f.attrs["status"] = "interrupted"
     p = script("cache_effect", cut, active, "--out", tmp_path / "c")
     assert "not finished" in p.stderr
+
+
+# run a script as if matplotlib were not installed: its import raises ModuleNotFoundError
+WITHOUT_MATPLOTLIB = """
+import runpy, sys
+sys.modules["matplotlib"] = None
+sys.path.insert(0, sys.argv[1])
+sys.argv = sys.argv[2:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+FIGURE_SCRIPTS = {
+    "convergence": ["missing.h5"],
+    "response": ["missing.h5"],
+    "diversity": ["missing.h5"],
+    "cache_effect": ["missing.h5"],
+    "migrations": ["missing.h5"],
+    "scaling": ["missing.h5", "--msg-seconds", "1e-5"],
+    "make_figures": ["--runs-dir", "runs"],
+}
+
+
+def without_matplotlib(name, *args, cwd):
+    cmd = [sys.executable, "-c", WITHOUT_MATPLOTLIB, str(ANALYSIS), str(ANALYSIS / f"{name}.py")]
+    return subprocess.run(
+        [*cmd, *map(str, args)], capture_output=True, text=True, timeout=120, cwd=cwd
+    )
+
+
+@pytest.mark.parametrize("name", sorted(FIGURE_SCRIPTS))
+def test_a_figure_script_without_matplotlib_says_how_to_install_it(tmp_path, name):
+    p = without_matplotlib(name, *FIGURE_SCRIPTS[name], "--out", tmp_path / "out", cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.startswith("error:") and len(p.stderr.splitlines()) == 1, p.stderr
+    assert "matplotlib" in p.stderr and "pip install -e '.[plots]'" in p.stderr
+    assert list(tmp_path.iterdir()) == []  # said before any run or output folder is made
+
+
+def test_the_table_scripts_need_no_matplotlib(made, tmp_path):
+    runs, _ = made
+    active = runs / "study" / "paper-active-seed1.h5"
+    for name in ("tables", "study_summary"):
+        p = without_matplotlib(name, active, "--out", tmp_path / name, cwd=REPO)
+        assert p.returncode == 0, p.stderr
+        assert "| --- |" in next((tmp_path / name).glob("*.md")).read_text()
