@@ -19,21 +19,47 @@ STDLIB_OK = {
 
 
 def _imports(path: Path) -> set[str]:
-    """Top-level names imported by a module; relative imports resolved inside distga."""
+    """The modules a module imports, anywhere in it (functions included), relative imports
+    resolved inside distga: ``from . import x`` gives ``distga.x`` (a module, or a name of
+    ``distga``, which no prefix rule confuses with another module)."""
     tree = ast.parse(path.read_text())
-    rel = path.relative_to(PKG.parent).with_suffix("").parts
+    package = path.relative_to(PKG.parent).parts[:-1]  # of a package's __init__, itself
     out = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):
             if node.level:
-                base = list(rel[: len(rel) - node.level])
+                base = list(package[: len(package) - node.level + 1])
                 mod = ".".join(base + ([node.module] if node.module else []))
-                out.add(mod)
             else:
-                out.add(node.module)
+                mod = node.module
+            out.add(mod)
+            out |= {f"{mod}.{a.name}" for a in node.names}
     return out
+
+
+def test_the_import_reader_sees_every_form(tmp_path, monkeypatch):
+    fake = tmp_path / "distga" / "sub"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("from . import x\n")
+    (fake / "mod.py").write_text(
+        "import a.b\nfrom . import y\nfrom .. import parallel\nfrom ..runlog import w\n"
+        "def f():\n    from mpi4py import MPI\n"
+    )
+    monkeypatch.setattr(__import__(__name__), "PKG", tmp_path / "distga")
+    assert _imports(fake / "__init__.py") == {"distga.sub", "distga.sub.x"}
+    assert _imports(fake / "mod.py") == {
+        "a.b",
+        "distga.sub",
+        "distga.sub.y",
+        "distga",
+        "distga.parallel",
+        "distga.runlog",
+        "distga.runlog.w",
+        "mpi4py",
+        "mpi4py.MPI",
+    }
 
 
 def _files(sub: str):
@@ -74,6 +100,12 @@ def test_only_parallel_imports_mpi4py_and_only_runlog_imports_h5py():
 
 
 def test_driver_and_cli_reach_mpi_only_through_the_parallel_layer():
+    # the driver and what it runs know no MPI at all; the command starts it through
+    # distga.parallel (``from . import parallel``), never through mpi4py itself
     for f in (PKG / "driver.py", PKG / "cache.py", PKG / "config.py", PKG / "islands"):
         for g in _files(str(f.relative_to(PKG))):
             assert not any(n.startswith("distga.parallel") for n in _imports(g)), g
+    for name in ("cli.py", "entry.py", "__main__.py"):
+        names = _imports(PKG / name)
+        assert not any(n.startswith("mpi4py") for n in names), name
+    assert "distga.parallel" in _imports(PKG / "cli.py")
