@@ -24,8 +24,13 @@ def _run(tmp_path, *extra, name="r.h5"):
     return code, out
 
 
-def test_run_writes_the_documented_layout(tmp_path):
-    code, out = _run(tmp_path, "--seed", "3")
+# soft wheel springs: no design keeps the working space
+SOFT = ["--set", "problem.bounds.k3=[500, 1000]", "--set", "problem.bounds.k4=[500, 1000]"]
+
+
+@pytest.mark.parametrize("extra,any_feasible", [([], True), (SOFT, False)])
+def test_run_writes_the_documented_layout(tmp_path, extra, any_feasible):
+    code, out = _run(tmp_path, "--seed", "3", *extra)
     assert code == 0
     with h5py.File(out, "r") as f:
         a = f.attrs
@@ -46,14 +51,20 @@ def test_run_writes_the_documented_layout(tmp_path):
         assert (p["new_analyses"][()] + p["cache_hits"][()] == 30).all()
         for k in ("rank_busy", "rank_comm", "rank_idle", "rank_designs"):
             assert f["timing"][k].shape == (g, 1)
-        b = f["best"]
-        i = int(np.argmax(p["fitness"][()].ravel()))
-        assert {"design", "genome", "objective", "constraints", "generation"} <= set(b)
-        # the best design is the best feasible one seen (every one here is feasible or not)
-        feas = (p["constraints"][()] <= 0).all(axis=2)
-        if feas.any():
-            assert b["objective"][()] == p["objective"][()][feas].min() or b["feasible"][()]
-        assert i >= 0
+        assert {"design", "genome", "objective", "constraints", "generation"} <= set(f["best"])
+        best = {k: v[()] for k, v in f["best"].items()}
+        pop = {k: v[()] for k, v in p.items()}
+    # the best design is the fittest feasible one seen (the fittest of all if none is
+    # feasible); a tie keeps the earliest: the first maximum in generation-major order
+    feasible = (pop["constraints"] <= 0).all(axis=2) & ~pop["diverged"]
+    fitness = np.where(feasible, pop["fitness"], -np.inf) if feasible.any() else pop["fitness"]
+    gen, row = np.unravel_index(np.argmax(fitness), fitness.shape)
+    assert feasible.any() == any_feasible == bool(best["feasible"])
+    assert best["generation"] == gen + 1 and best["fitness"] == pop["fitness"][gen, row]
+    assert np.array_equal(best["design"], pop["designs"][gen, row])
+    assert np.array_equal(best["genome"], pop["genomes"][gen, row])
+    assert best["objective"] == pop["objective"][gen, row]
+    assert np.array_equal(best["constraints"], pop["constraints"][gen, row])
 
 
 def test_same_seed_gives_bitwise_identical_history(tmp_path):

@@ -1,5 +1,12 @@
 """Island model: pure migration logic, and the same run on 1, 2 and 4 ranks."""
 
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
 import h5py
 import numpy as np
 import pytest
@@ -10,6 +17,7 @@ from distga.ga import Encoding, FitnessConfig, GAConfig, assess
 from distga.islands import merge, migrate, replacement_slots, topology_edges
 from distga.islands.migration import choose_emigrants
 from distga.problems import AnalyticProblem
+from distga.runlog import RunReader
 
 JOB = str(REPO / "jobs" / "islands-ring.toml")
 QUICK = [
@@ -109,87 +117,51 @@ def test_two_islands_same_history_on_1_2_and_4_ranks(tmp_path):
     assert ref["n_islands"] == 2 and len(ref["mig"]) > 0
     for n in (2, 4):
         for k, v in ref.items():
-            if k == "mig":
-                assert np.array_equal(hists[n][k], v)
-            else:
-                assert np.array_equal(hists[n][k], v), (n, k)
+            assert np.array_equal(hists[n][k], v), (n, k)
 
 
-def test_one_island_is_the_single_population_run(tmp_path):
-    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
-    assert main(["run", JOB, "--out", str(a), "--set", "islands.count=1", *QUICK]) == 0
-    assert (
-        main(
-            [
-                "run",
-                str(REPO / "jobs" / "paper-active.toml"),
-                "--out",
-                str(b),
-                "--set",
-                "ga.population=24",
-                "--set",
-                "ga.max_generations=12",
-                "--quiet",
-                "--seed",
-                "1",
-            ]
-        )
-        == 0
-    )
-    with h5py.File(a, "r") as fa, h5py.File(b, "r") as fb:
-        assert np.array_equal(fa["populations/0/genomes"][()], fb["populations/0/genomes"][()])
+def test_a_job_of_one_island_runs_as_the_single_population_run(tmp_path, job_file):
+    """``islands.count = 1`` is the single-population run: the island job with one island
+    gives the paper job's history bit for bit (its generator, its layout: no migrations)."""
+    ga = {"population": 24, "max_generations": 12}
+    one = job_file({"seed": 3, "ga": ga, "islands": {"count": 1}}, base="islands-ring")
+    single = job_file({"seed": 3, "ga": ga}, base="paper-active")
+    logs = tmp_path / "one.h5", tmp_path / "single.h5"
+    for job, out in zip((one, single), logs):
+        assert main(["run", str(job), "--out", str(out), "--quiet"]) == 0
+    with h5py.File(logs[0], "r") as a, h5py.File(logs[1], "r") as b:
+        assert a.attrs["n_islands"] == 1 and "island_stops" not in a.attrs
+        assert "migration_rng_state" not in a and len(a["migrations"]) == 0
+        for k in ("status", "stop_reason", "generations"):
+            assert a.attrs[k] == b.attrs[k], k
+        assert a.attrs["generations"] > 1
+        for k in ("genomes", "fitness", "objective", "constraints", "best_index", "rng_state"):
+            assert np.array_equal(a[f"populations/0/{k}"], b[f"populations/0/{k}"]), k
+        for k in ("design", "objective", "generation"):
+            assert np.array_equal(a[f"best/{k}"], b[f"best/{k}"]), k
 
 
-def test_island_stop_rules_are_recorded(tmp_path):
+def test_island_stop_rules_are_recorded(tmp_path, job_file):
     out = tmp_path / "s.h5"
-    assert (
-        main(
-            [
-                "run",
-                JOB,
-                "--out",
-                str(out),
-                "--set",
-                "islands.stop=any",
-                "--quiet",
-                "--set",
-                "ga.population=20",
-            ]
-        )
-        == 0
-    )
+    job = job_file({"ga": {"population": 20}, "islands": {"stop": "any"}}, base="islands-ring")
+    assert main(["run", str(job), "--out", str(out), "--quiet"]) == 0
     with h5py.File(out, "r") as f:
         assert f.attrs["status"] == "converged"
-        import json
-
         stops = json.loads(f.attrs["island_stops"])
-        assert any(s is not None for s in stops)
+        generations = int(f.attrs["generations"])
+    # the run ends with the first island to meet its rule; the other has not met it
+    met = [s for s in stops if s is not None]
+    assert met and all(s == [generations, "converged"] for s in met), stops
+    assert len(met) < len(stops), stops
 
 
-def test_island_run_interrupted_and_resumed_is_the_uninterrupted_run(tmp_path):
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    from distga.runlog import RunReader
-
-    slow = [
-        "--quiet",
-        "--set",
-        "problem.repeat=300",
-        "--set",
-        "ga.max_generations=20",
-        "--set",
-        "islands.migration_interval=3",
-        "--seed",
-        "2",
-    ]
+def test_island_run_interrupted_and_resumed_is_the_uninterrupted_run(tmp_path, job_file):
+    changes = {"seed": 2, "problem": {"repeat": 300}, "ga": {"max_generations": 20}}
+    job = str(job_file(changes | {"islands": {"migration_interval": 3}}, base="islands-ring"))
     ref, cut = tmp_path / "ref.h5", tmp_path / "cut.h5"
-    assert main(["run", JOB, "--out", str(ref), *slow]) == 0
+    assert main(["run", job, "--out", str(ref), "--quiet"]) == 0
     p = subprocess.Popen(
-        [sys.executable, "-m", "distga", "run", JOB, "--out", str(cut), *slow],
+        [sys.executable, "-m", "distga", "run", job, "--out", str(cut), "--quiet"],
         cwd=REPO,
         env=dict(os.environ),
         stderr=subprocess.PIPE,
@@ -237,22 +209,19 @@ def test_run_stop_reason():
 
 
 @pytest.mark.parametrize("seed", [1, 4])
-def test_stop_all_ended_by_the_cap_says_max_generations(tmp_path, seed):
-    import json
-
+def test_stop_all_ended_by_the_cap_says_max_generations(tmp_path, job_file, seed):
+    """Three islands, stop = "all": the cap ends an island (seed 1: one, after the other
+    two converged; seed 4: two, the third converged), and so the run, whatever converged."""
     out = tmp_path / "c.h5"
-    args = ["run", JOB, "--out", str(out), "--seed", str(seed), "--quiet"]
-    sets = {"ga.population": 20, "ga.max_generations": 25, "islands.count": 3}
-    sets |= {"islands.migration_interval": 100, "islands.migrants": 1, "islands.stop": "all"}
-    for k, v in sets.items():
-        args += ["--set", f"{k}={v}" if k != "islands.stop" else f'{k}="{v}"']
-    assert main(args) == 0
+    islands = {"count": 3, "migration_interval": 100, "migrants": 1, "stop": "all"}
+    changes = {"seed": seed, "ga": {"population": 20, "max_generations": 25}, "islands": islands}
+    job = job_file(changes, base="islands-ring")
+    assert main(["run", str(job), "--out", str(out), "--quiet"]) == 0
     with h5py.File(out, "r") as f:
         stops = json.loads(f.attrs["island_stops"])
-        capped = any(s[1] == "max_generations" for s in stops)
         assert all(s is not None for s in stops)
-        assert (f.attrs["status"] == "max_generations") == capped
-        assert f.attrs["generations"] == max(s[0] for s in stops)
+        assert [25, "max_generations"] in stops and [s[1] for s in stops].count("converged") > 0
+        assert f.attrs["status"] == "max_generations" and f.attrs["generations"] == 25
 
 
 def test_finished_island_run_marked_failed_resumes_without_a_generation_more(tmp_path):

@@ -167,11 +167,11 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, reference, ranks, delay
         _same_as_reference(out, reference)
 
 
-def test_live_reader_sees_growing_consistent_generations(tmp_path):
+def test_live_reader_and_info_see_growing_consistent_generations(tmp_path, capsys):
     out = tmp_path / "live.h5"
     p = _spawn(["run", JOB, "--out", str(out), *SLOW])
     _wait_generations(out, 1, p)
-    seen = []
+    seen, infos = [], []
     with RunReader(out) as r:
         while p.poll() is None and len(seen) < 200:
             g = r.refresh()
@@ -181,11 +181,18 @@ def test_live_reader_sees_growing_consistent_generations(tmp_path):
                 and (data["new_analyses"] + data["cache_hits"] == 40).all()
             )
             seen.append(g)
+            if len(seen) % 5 == 1:  # distga info reads the running file too
+                assert main(["info", str(out)]) == 0
+                infos.append((g, capsys.readouterr().out))
             time.sleep(0.05)
     p.communicate(timeout=60)
     assert seen == sorted(seen) and seen[-1] > seen[0]
-    # distga info reads a running file too
-    assert all(v >= 1 for v in seen)
+    running = [(g, text) for g, text in infos if "status running, " in text]
+    assert len(running) >= 2, infos
+    counts = [int(text.split("status running, ")[1].split()[0]) for _, text in running]
+    assert counts == sorted(counts) and counts[-1] > counts[0]
+    assert all(n >= g for n, (g, _) in zip(counts, running))  # committed ones, no fewer
+    assert all("best f = " in text and "k1 = " in text for _, text in running)
 
 
 def test_resume_refuses_a_conflicting_job_and_leaves_finished_runs_alone(tmp_path, capsys):
