@@ -290,29 +290,16 @@ def test_study_resumes_an_interrupted_run(tmp_path):
         assert r.status == "max_generations" and r.generations == 30 > done
 
 
-def test_migrations_script_equals_the_log(tmp_path):
+def test_migrations_script_equals_the_log(tmp_path, job_file):
     import csv as _csv
 
     from distga.runlog import RunReader as _Reader
 
     run_log = tmp_path / "isl.h5"
+    changes = {"ga": {"population": 16, "max_generations": 7}, "islands": {"migration_interval": 2}}
+    job = job_file(changes, base="islands-ring")
     r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "distga",
-            "run",
-            str(REPO / "jobs" / "islands-ring.toml"),
-            "--out",
-            str(run_log),
-            "--quiet",
-            "--set",
-            "ga.population=16",
-            "--set",
-            "ga.max_generations=7",
-            "--set",
-            "islands.migration_interval=2",
-        ],
+        [sys.executable, "-m", "distga", "run", str(job), "--out", str(run_log), "--quiet"],
         capture_output=True,
         text=True,
         timeout=300,

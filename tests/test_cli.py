@@ -78,26 +78,13 @@ def test_same_seed_gives_bitwise_identical_history(tmp_path):
         assert not np.array_equal(pa["genomes"][0], pc["genomes"][0])
 
 
-def test_cache_scopes_change_only_the_number_of_analyses(tmp_path):
+def test_cache_scopes_change_only_the_number_of_analyses(tmp_path, job_file):
     hist, analyses = {}, {}
     for scope in ("none", "generation", "run"):
         out = tmp_path / f"{scope}.h5"
+        job = job_file({"seed": 2, "ga": {"population": 40, "max_generations": 25}})
         code = main(
-            [
-                "run",
-                ACTIVE,
-                "--out",
-                str(out),
-                "--quiet",
-                "--seed",
-                "2",
-                "--set",
-                "ga.population=40",
-                "--set",
-                "ga.max_generations=25",
-                "--set",
-                f"cache.scope={scope}",
-            ]
+            ["run", str(job), "--out", str(out), "--quiet", "--set", f"cache.scope={scope}"]
         )
         assert code == 0
         with RunReader(out) as r:
@@ -111,23 +98,10 @@ def test_cache_scopes_change_only_the_number_of_analyses(tmp_path):
     assert analyses["run"] < analyses["generation"] < analyses["none"]
 
 
-def test_progress_lines_and_summary(tmp_path, capsys):
+def test_progress_lines_and_summary(tmp_path, capsys, job_file):
     out = tmp_path / "p.h5"
-    assert (
-        main(
-            [
-                "run",
-                ACTIVE,
-                "--out",
-                str(out),
-                "--set",
-                "ga.population=20",
-                "--set",
-                "ga.max_generations=3",
-            ]
-        )
-        == 0
-    )
+    job = job_file({"ga": {"population": 20, "max_generations": 3}})
+    assert main(["run", str(job), "--out", str(out)]) == 0
     text = capsys.readouterr().out
     gens = [ln for ln in text.splitlines() if ln.startswith("gen ")]
     assert len(gens) == 3
@@ -302,26 +276,15 @@ def test_job_validation_names_the_key(text, match):
         job_from_text(text)
 
 
-def test_odd_population_runs_the_unpaired_parent_is_copied(tmp_path):
+def test_odd_population_runs_the_unpaired_parent_is_copied(tmp_path, job_file):
     out = tmp_path / "odd.h5"
-    assert (
-        main(
-            [
-                "run",
-                ACTIVE,
-                "--out",
-                str(out),
-                "--quiet",
-                "--set",
-                "ga.population=21",
-                "--set",
-                "ga.max_generations=3",
-            ]
-        )
-        == 0
-    )
+    ga = {"population": 21, "max_generations": 8, "mutation_probability": 0.0, "stop_share": 1.0}
+    assert main(["run", str(job_file({"ga": ga})), "--out", str(out), "--quiet"]) == 0
     with RunReader(out) as r:
-        assert r.population()["genomes"].shape[1] == 21
+        genomes = r.population()["genomes"]
+    assert genomes.shape[:2] == (8, 21)
+    for before, after in zip(genomes, genomes[1:]):  # no mutation: the last child is a parent
+        assert (before == after[20]).all(axis=1).any()
 
 
 @pytest.mark.parametrize("fraction", [0.2, 0.45, 0.7, 0.95])

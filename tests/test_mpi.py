@@ -11,15 +11,13 @@ pytestmark = pytest.mark.mpi
 
 JOB = str(REPO / "jobs" / "paper-active.toml")
 # every batch spread over the ranks, however small (the default keeps tiny ones on rank 0)
-SMALL = [
-    "--set",
-    "ga.population=40",
-    "--set",
-    "ga.max_generations=12",
-    "--quiet",
-    "--set",
-    "parallel.min_parallel_seconds=0",
-]
+SMALL = {"ga": {"population": 40, "max_generations": 12}, "parallel": {"min_parallel_seconds": 0}}
+
+
+@pytest.fixture(scope="module")
+def small_run(job_file):
+    """``run`` of a small paper job whose every batch is spread: the arguments before --out."""
+    return ["run", str(job_file(SMALL)), "--quiet"]
 
 
 def _history(path):
@@ -38,11 +36,11 @@ def _history(path):
         }
 
 
-def test_same_history_on_1_2_3_4_ranks(tmp_path):
+def test_same_history_on_1_2_3_4_ranks(tmp_path, small_run):
     hist = {}
     for n in (None, 2, 3, 4):
         out = tmp_path / f"r{n}.h5"
-        r = run(["run", JOB, "--out", str(out), "--seed", "5"] + SMALL, n=n)
+        r = run([*small_run, "--out", str(out), "--seed", "5"], n=n)
         assert r.returncode == 0, r.stderr
         hist[n] = _history(out)
     ref = hist[None]
@@ -111,15 +109,16 @@ else:
 """
 
 
-def test_costly_batches_with_the_masters_share_on_a_thread_change_nothing(tmp_path):
+def test_costly_batches_with_the_masters_share_on_a_thread_change_nothing(tmp_path, job_file):
     # a block of 8 designs at repeat 12 takes several ms: from the second generation on
     # the master analyses its chunks on its helper thread while it serves the workers
-    costly = SMALL + ["--set", "problem.repeat=12", "--set", "ga.max_generations=5"]
-    costly += ["--set", 'cache.scope="none"', "--set", "ga.stop_share=1.0"]
+    costly = {"seed": 3, "problem": {"repeat": 12}, "cache": {"scope": "none"}}
+    costly["ga"] = {"population": 40, "max_generations": 5, "stop_share": 1.0}
+    job = str(job_file(costly | {"parallel": {"min_parallel_seconds": 0}}))
     hist = {}
     for n in (None, 2, 3):
         out = tmp_path / f"c{n}.h5"
-        r = run(["run", JOB, "--out", str(out), "--seed", "3"] + costly, n=n, timeout=240)
+        r = run(["run", job, "--out", str(out), "--quiet"], n=n, timeout=240)
         assert r.returncode == 0, r.stderr
         hist[n] = _history(out)
     for n in (2, 3):
@@ -140,12 +139,10 @@ def test_serial_and_mpi_evaluation_agree_bitwise(variant):
     assert "AGREE" in r.stdout
 
 
-def test_exception_on_a_worker_ends_the_job(tmp_path):
+def test_exception_on_a_worker_ends_the_job(tmp_path, small_run):
     out = tmp_path / "f.h5"
     t0 = time.monotonic()
-    r = run(
-        ["run", JOB, "--out", str(out)] + SMALL, n=2, timeout=60, env={"DISTGA_TEST_FAULT": "1:3"}
-    )
+    r = run([*small_run, "--out", str(out)], n=2, timeout=60, env={"DISTGA_TEST_FAULT": "1:3"})
     assert time.monotonic() - t0 < 30
     assert r.returncode != 0
     assert "injected test fault on rank 1" in r.stderr and "Traceback" in r.stderr
@@ -156,11 +153,11 @@ def test_exception_on_a_worker_ends_the_job(tmp_path):
         assert "rank 1" in f.attrs["stop_reason"]
 
 
-def test_exception_on_the_master_ends_the_job(tmp_path):
+def test_exception_on_the_master_ends_the_job(tmp_path, small_run):
     out = tmp_path / "m.h5"
     t0 = time.monotonic()
     env = {"DISTGA_TEST_FAULT": "0:3"}
-    r = run(["run", JOB, "--out", str(out)] + SMALL, n=2, timeout=60, env=env)
+    r = run([*small_run, "--out", str(out)], n=2, timeout=60, env=env)
     assert time.monotonic() - t0 < 30
     assert r.returncode == 1
     assert "injected test fault on rank 0 in batch 3" in r.stderr and "Traceback" in r.stderr
@@ -205,21 +202,19 @@ def test_exception_in_the_masters_own_block_is_raised():
     assert "RAISED injected fault in the master's block" in r.stdout
 
 
-def test_unwritable_out_path_fails_fast_on_every_rank(tmp_path):
+def test_unwritable_out_path_fails_fast_on_every_rank(tmp_path, small_run):
     t0 = time.monotonic()
-    r = run(["run", JOB, "--out", str(tmp_path / "missing" / "x.h5")] + SMALL, n=2, timeout=60)
+    r = run([*small_run, "--out", str(tmp_path / "missing" / "x.h5")], n=2, timeout=60)
     assert time.monotonic() - t0 < 30
     assert r.returncode == 2
     assert "does not exist" in r.stderr
     assert not (tmp_path / "missing").exists()
 
 
-def test_worker_killed_mid_run_ends_the_job(tmp_path):
+def test_worker_killed_mid_run_ends_the_job(tmp_path, small_run):
     out = tmp_path / "k.h5"
     t0 = time.monotonic()
-    r = run(
-        ["run", JOB, "--out", str(out)] + SMALL, n=3, timeout=60, env={"DISTGA_TEST_KILL": "2:4"}
-    )
+    r = run([*small_run, "--out", str(out)], n=3, timeout=60, env={"DISTGA_TEST_KILL": "2:4"})
     assert time.monotonic() - t0 < 30
     assert r.returncode != 0
     wait_for_writer(out)
@@ -232,21 +227,12 @@ def test_worker_killed_mid_run_ends_the_job(tmp_path):
         assert f["populations/0/objective"].shape[0] == n
 
 
-def test_small_batches_stay_on_rank_0_and_change_nothing(tmp_path):
+def test_small_batches_stay_on_rank_0_and_change_nothing(tmp_path, job_file):
     a, b = tmp_path / "a.h5", tmp_path / "b.h5"
-    base = ["--set", "ga.population=40", "--set", "ga.max_generations=8", "--quiet"]
-    assert (
-        run(
-            ["run", JOB, "--out", str(a), *base, "--set", "parallel.min_parallel_seconds=10"], n=2
-        ).returncode
-        == 0
-    )
-    assert (
-        run(
-            ["run", JOB, "--out", str(b), *base, "--set", "parallel.min_parallel_seconds=0"], n=2
-        ).returncode
-        == 0
-    )
+    for out, seconds in ((a, 10), (b, 0)):
+        changes = {"ga": {"population": 40, "max_generations": 8}}
+        job = job_file(changes | {"parallel": {"min_parallel_seconds": seconds}})
+        assert run(["run", str(job), "--out", str(out), "--quiet"], n=2).returncode == 0
     ha, hb = _history(a), _history(b)
     assert (ha["rank_designs"][1:, 1] == 0).all()  # after the first, measured, generation
     assert hb["rank_designs"][:, 1].sum() > 0
@@ -276,23 +262,20 @@ def test_two_ranks_with_a_cold_numba_cache(tmp_path):
     assert any((tmp_path / "nc").rglob("*.nbi"))  # the cache was written
 
 
-def test_info_under_mpiexec_prints_once(tmp_path):
+def test_info_under_mpiexec_prints_once(tmp_path, small_run):
     out = tmp_path / "i.h5"
-    assert run(["run", JOB, "--out", str(out), *SMALL]).returncode == 0
+    assert run([*small_run, "--out", str(out)]).returncode == 0
     r = run(["info", str(out)], n=2, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("best f =") == 1
 
 
-def test_a_failed_batch_leaves_no_send_unmatched(tmp_path):
+def test_a_failed_batch_leaves_no_send_unmatched(tmp_path, job_file):
     """A worker fails while large tasks for it are on their way: it takes and drops them
     before its stop, and rank 0 lets them finish, so MPI finalises cleanly (no internal
     error or 'pending references' from MPICH) and the job exits 1 with the fault."""
-    job = tmp_path / "big.toml"
-    job.write_text(
-        '[problem]\nkind = "analytic"\n[ga]\npopulation = 4000\nmax_generations = 4\n'
-        "[parallel]\nmin_parallel_seconds = 0\n"
-    )
+    big = {"problem": {"kind": "analytic"}, "ga": {"population": 4000, "max_generations": 4}}
+    job = job_file(big | {"parallel": {"min_parallel_seconds": 0}}, base=None)
     r = run(
         ["run", str(job), "--out", str(tmp_path / "b.h5"), "--quiet"],
         n=2,
@@ -304,14 +287,14 @@ def test_a_failed_batch_leaves_no_send_unmatched(tmp_path):
         assert sign not in r.stdout + r.stderr, r.stdout + r.stderr
 
 
-def test_every_rank_of_a_finished_job_ends_with_code_0(tmp_path):
+def test_every_rank_of_a_finished_job_ends_with_code_0(tmp_path, small_run):
     """A run's processes skip Python's teardown at exit, but through the C library's
     exit(): MPICH tells its process manager that a rank has finalised from a C exit
     handler, and a rank gone without it made the manager kill the ranks still ending
     (exit 9, 'BAD TERMINATION'; seen in 2 of 10 paper runs and 6 of 8 resumes of a
     finished log on 4 ranks)."""
     out = tmp_path / "done.h5"
-    r = run(["run", JOB, "--out", str(out), *SMALL], n=2)
+    r = run([*small_run, "--out", str(out)], n=2)
     assert r.returncode == 0, r.stdout + r.stderr
     for _ in range(4):
         r = run(["resume", str(out)], n=4)  # finished: nothing to do, so all exit together

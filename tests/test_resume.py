@@ -14,18 +14,6 @@ from distga.cli import main
 from distga.runlog import RunReader
 
 JOB = str(REPO / "jobs" / "paper-active.toml")
-# each generation costs ~0.1 s (repeat) so that signals land mid-run
-SLOW = [
-    "--set",
-    "ga.population=40",
-    "--set",
-    "ga.max_generations=40",
-    "--set",
-    "problem.repeat=30",
-    "--seed",
-    "4",
-    "--quiet",
-]
 FIELDS = ("genomes", "designs", "objective", "constraints", "fitness", "best_index", "new_analyses")
 
 
@@ -60,9 +48,21 @@ def _wait_generations(path, k, proc, timeout=120):
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
+def slow_run(job_file):
+    """``run`` of the paper job at about 0.1 s a generation (repeat), so that signals land
+    mid-run: the arguments before ``--out``."""
+    changes = {
+        "seed": 4,
+        "problem": {"repeat": 30},
+        "ga": {"population": 40, "max_generations": 40},
+    }
+    return ["run", str(job_file(changes)), "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, slow_run):
     out = tmp_path_factory.mktemp("ref") / "ref.h5"
-    assert main(["run", JOB, "--out", str(out), *SLOW]) == 0
+    assert main([*slow_run, "--out", str(out)]) == 0
     with RunReader(out) as r:
         return {k: v for k, v in r.population().items() if k in FIELDS}, r.best(), r.status
 
@@ -84,12 +84,12 @@ def _stop_signal():
 
 
 @pytest.mark.mpi
-def test_repeats_of_the_signal_within_a_second_keep_exit_75(tmp_path):
+def test_repeats_of_the_signal_within_a_second_keep_exit_75(tmp_path, slow_run):
     """A scheduler and mpiexec both deliver the time-limit signal: repeats within the
     debounce second, which land while the ranks shut down, must not kill them (Python puts
     the default action back before MPI finalises)."""
     out = tmp_path / "r.h5"
-    p = _spawn(["run", JOB, "--out", str(out), *SLOW], n=2)
+    p = _spawn([*slow_run, "--out", str(out)], n=2)
     _wait_generations(out, 3, p)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 0.9 and p.poll() is None:
@@ -110,9 +110,11 @@ def test_repeats_of_the_signal_within_a_second_keep_exit_75(tmp_path):
         pytest.param(2, None, marks=pytest.mark.mpi),  # ... and on fewer
     ],
 )
-def test_sigterm_then_resume_gives_the_uninterrupted_run(tmp_path, reference, ranks, then):
+def test_sigterm_then_resume_gives_the_uninterrupted_run(
+    tmp_path, slow_run, reference, ranks, then
+):
     out = tmp_path / "t.h5"
-    p = _spawn(["run", JOB, "--out", str(out), *SLOW], n=ranks)
+    p = _spawn([*slow_run, "--out", str(out)], n=ranks)
     _wait_generations(out, 5, p)
     t0 = time.monotonic()
     os.killpg(p.pid, _stop_signal()) if ranks else p.send_signal(signal.SIGTERM)
@@ -142,11 +144,11 @@ def test_sigterm_then_resume_gives_the_uninterrupted_run(tmp_path, reference, ra
 @pytest.mark.parametrize(
     "ranks,delays", [(None, (0.3, 1.1, 2.3)), pytest.param(2, (0.7, 1.9), marks=pytest.mark.mpi)]
 )
-def test_sigkill_at_random_moments_then_resume(tmp_path, reference, ranks, delays):
+def test_sigkill_at_random_moments_then_resume(tmp_path, slow_run, reference, ranks, delays):
     rng = np.random.default_rng(len(delays))
     for i, base in enumerate(delays):
         out = tmp_path / f"k{i}.h5"
-        p = _spawn(["run", JOB, "--out", str(out), *SLOW], n=ranks)
+        p = _spawn([*slow_run, "--out", str(out)], n=ranks)
         _wait_generations(out, 1, p)
         time.sleep(base + rng.random() * 0.2)
         os.killpg(p.pid, signal.SIGKILL)
@@ -167,9 +169,9 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, reference, ranks, delay
         _same_as_reference(out, reference)
 
 
-def test_live_reader_and_info_see_growing_consistent_generations(tmp_path, capsys):
+def test_live_reader_and_info_see_growing_consistent_generations(tmp_path, slow_run, capsys):
     out = tmp_path / "live.h5"
-    p = _spawn(["run", JOB, "--out", str(out), *SLOW])
+    p = _spawn([*slow_run, "--out", str(out)])
     _wait_generations(out, 1, p)
     seen, infos = [], []
     with RunReader(out) as r:
@@ -224,10 +226,10 @@ def test_warm_cache_changes_only_the_number_of_analyses(tmp_path):
         assert pc["new_analyses"].sum() == 0 < pb["new_analyses"].sum()
 
 
-def test_second_ctrl_c_ends_at_once_and_the_file_stays_readable(tmp_path):
+def test_second_ctrl_c_ends_at_once_and_the_file_stays_readable(tmp_path, slow_run):
     out = tmp_path / "cc.h5"
     # a generation of several seconds in one chunk: the first Ctrl-C must wait for it
-    p = _spawn(["run", JOB, "--out", str(out), *SLOW, "--set", "problem.repeat=2000"])
+    p = _spawn([*slow_run, "--out", str(out), "--set", "problem.repeat=2000"])
     _wait_generations(out, 1, p)
     p.send_signal(signal.SIGINT)
     time.sleep(1.3)  # past the 1 s in which a repeat counts as the same request
@@ -241,11 +243,13 @@ def test_second_ctrl_c_ends_at_once_and_the_file_stays_readable(tmp_path):
         assert g >= 1 and len(r.population()["genomes"]) == g
 
 
-def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(tmp_path, monkeypatch, capsys):
+def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(
+    tmp_path, slow_run, monkeypatch, capsys
+):
     import distga.cli as cli
 
     out = tmp_path / "live.h5"
-    p = _spawn(["run", JOB, "--out", str(out), *SLOW, "--set", "problem.repeat=100"])
+    p = _spawn([*slow_run, "--out", str(out), "--set", "problem.repeat=100"])
     try:
         _wait_generations(out, 1, p)
         assert main(["info", str(out)]) == 0
@@ -270,9 +274,11 @@ def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(tmp_path, m
         assert r.status in ("converged", "max_generations")
 
 
-def test_a_killed_writer_ends_the_run_with_its_message_and_the_log_resumes(tmp_path, reference):
+def test_a_killed_writer_ends_the_run_with_its_message_and_the_log_resumes(
+    tmp_path, slow_run, reference
+):
     out = tmp_path / "w.h5"
-    p = _spawn(["run", JOB, "--out", str(out), *SLOW])
+    p = _spawn([*slow_run, "--out", str(out)])
     _wait_generations(out, 3, p)
     with RunReader(out) as r:
         writer_pid = int(r.attrs["writer"].rpartition(":")[2])
