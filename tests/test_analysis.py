@@ -64,6 +64,7 @@ def run_path(runs: Path, label: str) -> Path:
     return runs / (folder or "study") / f"{stem}.h5"
 
 
+@pytest.mark.slow
 def test_every_script_has_help():
     procs = [
         subprocess.Popen(
@@ -95,6 +96,7 @@ def test_no_script_imports_mpi4py_or_h5py():
                 assert not m.startswith("distga.parallel"), (path.name, m)
 
 
+@pytest.mark.slow
 def test_figures_and_tables_are_written(made):
     _, out = made
     for name in ("convergence", "response", "cache_effect", "diversity"):
@@ -106,6 +108,7 @@ def test_figures_and_tables_are_written(made):
         assert len(table(out / f"{name}.csv")) > 0
 
 
+@pytest.mark.slow
 def test_convergence_equals_the_log(made):
     runs, out = made
     rows = table(out / "convergence.csv")
@@ -125,6 +128,7 @@ def test_convergence_equals_the_log(made):
             assert float(r["median"]) == np.median(obj[np.isfinite(obj)])
 
 
+@pytest.mark.slow
 def test_response_equals_the_log(made):
     runs, out = made
     rows = table(out / "response.csv")
@@ -144,6 +148,7 @@ def test_response_equals_the_log(made):
         assert (not b["feasible"], b["objective"]) == min(key)
 
 
+@pytest.mark.slow
 def test_tables_equal_the_log(made):
     runs, out = made
     rows = table(out / "tables.csv")
@@ -174,6 +179,7 @@ def test_tables_equal_the_log(made):
     assert paper5["analyses"] == "2558" and float(paper5["f [m/s^2]"]) == 0.3705
 
 
+@pytest.mark.slow
 def test_cache_effect_equals_the_log(made):
     runs, out = made
     rows = table(out / "cache_effect.csv")
@@ -196,6 +202,7 @@ def test_cache_effect_equals_the_log(made):
     assert [r["analyses"] for r in paper] == ["2500", "1436"]
 
 
+@pytest.mark.slow
 def test_diversity_equals_the_log(made):
     runs, out = made
     rows = table(out / "diversity.csv")
@@ -212,6 +219,7 @@ def test_diversity_equals_the_log(made):
         assert float(r["stop_share"]) == 0.3
 
 
+@pytest.mark.slow
 def test_study_summary_equals_the_logs(made):
     runs, out = made
     rows = table(out / "study.csv")
@@ -235,6 +243,7 @@ def test_study_summary_equals_the_logs(made):
     assert int(r["runs"]) == 5 and float(r["min"]) == 0.3705 and float(r["max"]) == 0.385
 
 
+@pytest.mark.slow
 def test_study_skips_finished_runs_and_refuses_another_job(made, tmp_path):
     runs, _ = made
     again = script("study", "--jobs", ACTIVE, "--seeds", 2, "--out-dir", runs / "study", *TINY)
@@ -249,6 +258,7 @@ def test_study_skips_finished_runs_and_refuses_another_job(made, tmp_path):
         assert r.status in ("converged", "max_generations") and r.attrs["seed"] == 1
 
 
+@pytest.mark.slow
 def test_islands_run_gives_one_line_per_island(tmp_path):
     job = REPO / "jobs" / "islands-ring.toml"
     out = tmp_path / "isl.h5"
@@ -265,6 +275,7 @@ def test_islands_run_gives_one_line_per_island(tmp_path):
         assert len(rows) == n * g
 
 
+@pytest.mark.slow
 def test_study_resumes_an_interrupted_run(tmp_path):
     out = tmp_path / "paper-active-seed1.h5"
     sets = ["--set", "ga.max_generations=30", "--set", "problem.repeat=20"]  # ~0.1 s a generation
@@ -332,6 +343,7 @@ def _run(out, *args, job=ACTIVE):
     return out
 
 
+@pytest.mark.slow
 def test_scripts_tell_apart_or_skip_runs_they_cannot_compare(made, tmp_path):
     import h5py
 
@@ -391,6 +403,7 @@ def test_scripts_tell_apart_or_skip_runs_they_cannot_compare(made, tmp_path):
     assert p.returncode != 0 and "Traceback" not in p.stderr
 
 
+@pytest.mark.slow
 def test_sweep_scripts_refuse_bad_counts_and_a_file_as_out_dir(tmp_path):
     afile = tmp_path / "afile"
     afile.write_text("")
@@ -440,6 +453,7 @@ def test_the_mpi_launcher_is_found_beside_python_then_on_path(tmp_path, monkeypa
     assert mpiexec_command(on_path) == [on_path]
 
 
+@pytest.mark.slow
 def test_scripts_refuse_damaged_logs_twins_and_bad_output_folders_in_one_line(made, tmp_path):
     import h5py
 
@@ -513,6 +527,7 @@ def test_a_figure_script_without_matplotlib_says_how_to_install_it(tmp_path, nam
     assert list(tmp_path.iterdir()) == []  # said before any run or output folder is made
 
 
+@pytest.mark.slow
 def test_the_table_scripts_need_no_matplotlib(made, tmp_path):
     runs, _ = made
     active = runs / "study" / "paper-active-seed1.h5"

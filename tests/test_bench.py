@@ -33,6 +33,7 @@ def test_overhead_figures_add_up():
     assert 0 < o["analysis"] < o["loop"] and 0 < o["share"] < 1 and o["generations"] >= 2
 
 
+@pytest.mark.slow
 def test_core_ceiling_runs_the_jobs_analyses_alone_and_together():
     c = core_ceiling(
         str(REPO / "jobs" / "paper-active.toml"),

@@ -148,6 +148,7 @@ def test_the_writer_child_runs_the_copy_of_distga_that_started_it(tmp_path):
 MANY = dict(n_islands=300, population=2, genome_length=2, n_var=1, n_constraints=1, n_peaks=1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("existing", [False, True])
 def test_a_writer_killed_while_it_makes_the_log_leaves_none_behind(tmp_path, existing):
     """A node failure or the OOM killer while the datasets are made: no half-made log

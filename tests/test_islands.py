@@ -155,6 +155,7 @@ def test_island_stop_rules_are_recorded(tmp_path, job_file):
     assert len(met) < len(stops), stops
 
 
+@pytest.mark.slow
 def test_island_run_interrupted_and_resumed_is_the_uninterrupted_run(tmp_path, job_file):
     changes = {"seed": 2, "problem": {"repeat": 300}, "ga": {"max_generations": 20}}
     job = str(job_file(changes | {"islands": {"migration_interval": 3}}, base="islands-ring"))

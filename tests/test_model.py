@@ -78,6 +78,7 @@ def _acc(x, y):
     return y @ a[5]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["run5", "run1"])
 def test_peaks_agree_with_independent_solution(name):
     x = np.array(TABLE2[name][0], float)
@@ -88,6 +89,7 @@ def test_peaks_agree_with_independent_solution(name):
         assert abs(rk4_peak - exact_peak) / exact_peak < 1e-3
 
 
+@pytest.mark.slow
 def test_rk4_state_error_falls_by_about_16_when_dt_halves():
     x = np.array(TABLE2["run5"][0], float)
     wl = WL[1]

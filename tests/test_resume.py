@@ -141,6 +141,7 @@ def test_sigterm_then_resume_gives_the_uninterrupted_run(
         assert int(r.attrs["n_ranks"]) == (then or 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "ranks,delays", [(None, (0.3, 1.1, 2.3)), pytest.param(2, (0.7, 1.9), marks=pytest.mark.mpi)]
 )
@@ -226,6 +227,7 @@ def test_warm_cache_changes_only_the_number_of_analyses(tmp_path):
         assert pc["new_analyses"].sum() == 0 < pb["new_analyses"].sum()
 
 
+@pytest.mark.slow
 def test_second_ctrl_c_ends_at_once_and_the_file_stays_readable(tmp_path, slow_run):
     out = tmp_path / "cc.h5"
     # a generation of several seconds in one chunk: the first Ctrl-C must wait for it
@@ -243,6 +245,7 @@ def test_second_ctrl_c_ends_at_once_and_the_file_stays_readable(tmp_path, slow_r
         assert g >= 1 and len(r.population()["genomes"]) == g
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(
     tmp_path, slow_run, monkeypatch, capsys
 ):
