@@ -301,6 +301,7 @@ def test_study_resumes_an_interrupted_run(tmp_path):
         assert r.status == "max_generations" and r.generations == 30 > done
 
 
+@pytest.mark.slow
 def test_migrations_script_equals_the_log(tmp_path, job_file):
     import csv as _csv
 

@@ -300,6 +300,7 @@ def test_a_truncated_run_log_is_an_error_not_a_hang(tmp_path, capsys, fraction):
     assert "truncated" in err and err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_output_piped_into_head_ends_the_printing_not_the_run(tmp_path):
     """``distga run ... | head -2``: the run goes on, quietly, to its end and its log."""
     import subprocess
@@ -332,6 +333,7 @@ def test_info_piped_into_head_is_no_error(tmp_path):
     assert p.wait(timeout=60) == 0 and err == "", err
 
 
+@pytest.mark.slow
 def test_a_signal_while_the_program_starts_stops_the_run_after_generation_1(tmp_path):
     """The handlers go in before the heavy imports: SIGUSR1 sent as soon as the process
     catches it (before its log exists, while numpy, numba and the kernels load) stops

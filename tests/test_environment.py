@@ -39,6 +39,7 @@ def _finished(out, generations=4):
         return r.status == "max_generations" and r.generations == generations
 
 
+@pytest.mark.slow
 def test_closed_standard_input_and_output_do_not_take_the_writers_pipes(tmp_path):
     """Started from cron or with ``<&- >&-``: the pipes to the writer get numbers 0 and 1,
     which the child's own standard streams would replace."""
@@ -48,6 +49,7 @@ def test_closed_standard_input_and_output_do_not_take_the_writers_pipes(tmp_path
     assert _finished(out)
 
 
+@pytest.mark.slow
 def test_output_to_a_full_device_ends_the_printing_not_the_run(tmp_path):
     out = tmp_path / "full.h5"
     p = _shell(f"{_distga(out)} > /dev/full")
@@ -58,6 +60,7 @@ def test_output_to_a_full_device_ends_the_printing_not_the_run(tmp_path):
     assert "damaged" not in q.stderr
 
 
+@pytest.mark.slow
 def test_a_job_file_is_read_as_utf8_in_any_locale(tmp_path):
     job = tmp_path / "utf8.toml"
     job.write_text(open(ACTIVE).read() + "# N·s/m, Ω\n", encoding="utf-8")
@@ -273,6 +276,7 @@ def _marked_running_elsewhere(tmp_path):
     return out
 
 
+@pytest.mark.slow
 def test_a_log_that_a_writer_on_another_host_keeps_changing_is_left_alone(
     tmp_path, capsys, monkeypatch
 ):
@@ -317,6 +321,7 @@ def test_a_log_that_a_writer_on_another_host_keeps_changing_is_left_alone(
             assert time.monotonic() - t0 > 1.0
 
 
+@pytest.mark.slow
 def test_a_waiting_writer_touches_its_log(tmp_path):
     from distga.runlog.service import HEARTBEAT_SECONDS
 

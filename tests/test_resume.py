@@ -101,6 +101,7 @@ def test_repeats_of_the_signal_within_a_second_keep_exit_75(tmp_path, slow_run):
         assert r.status == "interrupted" and r.generations >= 3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "ranks,then",
     [
@@ -170,6 +171,7 @@ def test_sigkill_at_random_moments_then_resume(tmp_path, slow_run, reference, ra
         _same_as_reference(out, reference)
 
 
+@pytest.mark.slow
 def test_live_reader_and_info_see_growing_consistent_generations(tmp_path, slow_run, capsys):
     out = tmp_path / "live.h5"
     p = _spawn([*slow_run, "--out", str(out)])
@@ -277,6 +279,7 @@ def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(
         assert r.status in ("converged", "max_generations")
 
 
+@pytest.mark.slow
 def test_a_killed_writer_ends_the_run_with_its_message_and_the_log_resumes(
     tmp_path, slow_run, reference
 ):
