@@ -24,8 +24,13 @@ def _run(tmp_path, *extra, name="r.h5"):
     return code, out
 
 
-def test_run_writes_the_documented_layout(tmp_path):
-    code, out = _run(tmp_path, "--seed", "3")
+# soft wheel springs: no design keeps the working space
+SOFT = ["--set", "problem.bounds.k3=[500, 1000]", "--set", "problem.bounds.k4=[500, 1000]"]
+
+
+@pytest.mark.parametrize("extra,any_feasible", [([], True), (SOFT, False)])
+def test_run_writes_the_documented_layout(tmp_path, extra, any_feasible):
+    code, out = _run(tmp_path, "--seed", "3", *extra)
     assert code == 0
     with h5py.File(out, "r") as f:
         a = f.attrs
@@ -46,14 +51,20 @@ def test_run_writes_the_documented_layout(tmp_path):
         assert (p["new_analyses"][()] + p["cache_hits"][()] == 30).all()
         for k in ("rank_busy", "rank_comm", "rank_idle", "rank_designs"):
             assert f["timing"][k].shape == (g, 1)
-        b = f["best"]
-        i = int(np.argmax(p["fitness"][()].ravel()))
-        assert {"design", "genome", "objective", "constraints", "generation"} <= set(b)
-        # the best design is the best feasible one seen (every one here is feasible or not)
-        feas = (p["constraints"][()] <= 0).all(axis=2)
-        if feas.any():
-            assert b["objective"][()] == p["objective"][()][feas].min() or b["feasible"][()]
-        assert i >= 0
+        assert {"design", "genome", "objective", "constraints", "generation"} <= set(f["best"])
+        best = {k: v[()] for k, v in f["best"].items()}
+        pop = {k: v[()] for k, v in p.items()}
+    # the best design is the fittest feasible one seen (the fittest of all if none is
+    # feasible); a tie keeps the earliest: the first maximum in generation-major order
+    feasible = (pop["constraints"] <= 0).all(axis=2) & ~pop["diverged"]
+    fitness = np.where(feasible, pop["fitness"], -np.inf) if feasible.any() else pop["fitness"]
+    gen, row = np.unravel_index(np.argmax(fitness), fitness.shape)
+    assert feasible.any() == any_feasible == bool(best["feasible"])
+    assert best["generation"] == gen + 1 and best["fitness"] == pop["fitness"][gen, row]
+    assert np.array_equal(best["design"], pop["designs"][gen, row])
+    assert np.array_equal(best["genome"], pop["genomes"][gen, row])
+    assert best["objective"] == pop["objective"][gen, row]
+    assert np.array_equal(best["constraints"], pop["constraints"][gen, row])
 
 
 def test_same_seed_gives_bitwise_identical_history(tmp_path):
@@ -67,26 +78,13 @@ def test_same_seed_gives_bitwise_identical_history(tmp_path):
         assert not np.array_equal(pa["genomes"][0], pc["genomes"][0])
 
 
-def test_cache_scopes_change_only_the_number_of_analyses(tmp_path):
+def test_cache_scopes_change_only_the_number_of_analyses(tmp_path, job_file):
     hist, analyses = {}, {}
     for scope in ("none", "generation", "run"):
         out = tmp_path / f"{scope}.h5"
+        job = job_file({"seed": 2, "ga": {"population": 40, "max_generations": 25}})
         code = main(
-            [
-                "run",
-                ACTIVE,
-                "--out",
-                str(out),
-                "--quiet",
-                "--seed",
-                "2",
-                "--set",
-                "ga.population=40",
-                "--set",
-                "ga.max_generations=25",
-                "--set",
-                f"cache.scope={scope}",
-            ]
+            ["run", str(job), "--out", str(out), "--quiet", "--set", f"cache.scope={scope}"]
         )
         assert code == 0
         with RunReader(out) as r:
@@ -100,23 +98,10 @@ def test_cache_scopes_change_only_the_number_of_analyses(tmp_path):
     assert analyses["run"] < analyses["generation"] < analyses["none"]
 
 
-def test_progress_lines_and_summary(tmp_path, capsys):
+def test_progress_lines_and_summary(tmp_path, capsys, job_file):
     out = tmp_path / "p.h5"
-    assert (
-        main(
-            [
-                "run",
-                ACTIVE,
-                "--out",
-                str(out),
-                "--set",
-                "ga.population=20",
-                "--set",
-                "ga.max_generations=3",
-            ]
-        )
-        == 0
-    )
+    job = job_file({"ga": {"population": 20, "max_generations": 3}})
+    assert main(["run", str(job), "--out", str(out)]) == 0
     text = capsys.readouterr().out
     gens = [ln for ln in text.splitlines() if ln.startswith("gen ")]
     assert len(gens) == 3
@@ -291,26 +276,15 @@ def test_job_validation_names_the_key(text, match):
         job_from_text(text)
 
 
-def test_odd_population_runs_the_unpaired_parent_is_copied(tmp_path):
+def test_odd_population_runs_the_unpaired_parent_is_copied(tmp_path, job_file):
     out = tmp_path / "odd.h5"
-    assert (
-        main(
-            [
-                "run",
-                ACTIVE,
-                "--out",
-                str(out),
-                "--quiet",
-                "--set",
-                "ga.population=21",
-                "--set",
-                "ga.max_generations=3",
-            ]
-        )
-        == 0
-    )
+    ga = {"population": 21, "max_generations": 8, "mutation_probability": 0.0, "stop_share": 1.0}
+    assert main(["run", str(job_file({"ga": ga})), "--out", str(out), "--quiet"]) == 0
     with RunReader(out) as r:
-        assert r.population()["genomes"].shape[1] == 21
+        genomes = r.population()["genomes"]
+    assert genomes.shape[:2] == (8, 21)
+    for before, after in zip(genomes, genomes[1:]):  # no mutation: the last child is a parent
+        assert (before == after[20]).all(axis=1).any()
 
 
 @pytest.mark.parametrize("fraction", [0.2, 0.45, 0.7, 0.95])
@@ -326,6 +300,7 @@ def test_a_truncated_run_log_is_an_error_not_a_hang(tmp_path, capsys, fraction):
     assert "truncated" in err and err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_output_piped_into_head_ends_the_printing_not_the_run(tmp_path):
     """``distga run ... | head -2``: the run goes on, quietly, to its end and its log."""
     import subprocess
@@ -358,6 +333,7 @@ def test_info_piped_into_head_is_no_error(tmp_path):
     assert p.wait(timeout=60) == 0 and err == "", err
 
 
+@pytest.mark.slow
 def test_a_signal_while_the_program_starts_stops_the_run_after_generation_1(tmp_path):
     """The handlers go in before the heavy imports: SIGUSR1 sent as soon as the process
     catches it (before its log exists, while numpy, numba and the kernels load) stops
