@@ -39,8 +39,10 @@ def distga_curve(path: Path) -> dict:
         rows = r.refinement()
         if rows is not None:
             feas = rows["feasible"]
-            steps += [(int(a), f if ok else np.inf) for a, f, ok in
-                      zip(rows["analysed"], rows["objective"], feas)]
+            steps += [
+                (int(a), f if ok else np.inf)
+                for a, f, ok in zip(rows["analysed"], rows["objective"], feas)
+            ]
         n, f = best_so_far(*(np.array(x) for x in zip(*steps)), np.ones(len(steps), bool))
         best, refined = r.best(), r.refined()
         return {
@@ -76,7 +78,9 @@ def pymoo_run(variant: str, seed: int, budget: int, integer: bool) -> dict:
 
     class Suspension(Problem):
         def __init__(self):
-            lo, hi = (np.zeros(sp.n_var), np.full(sp.n_var, 63)) if integer else (sp.lower, sp.upper)
+            lo, hi = (
+                (np.zeros(sp.n_var), np.full(sp.n_var, 63)) if integer else (sp.lower, sp.upper)
+            )
             super().__init__(n_var=sp.n_var, n_obj=1, n_ieq_constr=6, xl=lo, xu=hi)
 
         def _evaluate(self, X, out, *args, **kwargs):
@@ -93,17 +97,24 @@ def pymoo_run(variant: str, seed: int, budget: int, integer: bool) -> dict:
             curve.append((algorithm.evaluator.n_eval, float(opt.F[0]) if ok else np.inf))
 
     if integer:
-        algo = GA(pop_size=50, sampling=IntegerRandomSampling(), eliminate_duplicates=True,
-                  crossover=SBX(prob=1.0, eta=3.0, vtype=float, repair=RoundingRepair()),
-                  mutation=PM(prob=1.0, eta=3.0, vtype=float, repair=RoundingRepair()))
+        algo = GA(
+            pop_size=50,
+            sampling=IntegerRandomSampling(),
+            eliminate_duplicates=True,
+            crossover=SBX(prob=1.0, eta=3.0, vtype=float, repair=RoundingRepair()),
+            mutation=PM(prob=1.0, eta=3.0, vtype=float, repair=RoundingRepair()),
+        )
     else:
         algo = DE(pop_size=20, variant="DE/rand/1/bin")
     res = minimize(Suspension(), algo, ("n_evals", budget), seed=seed, callback=Track())
     feasible = res.X is not None and np.all(res.G <= 0)
     n, f = (np.array(x) for x in zip(*curve))
-    return {"grid": np.nan, "refined": float(res.F[0]) if feasible else np.inf,
-            "analyses": int(res.algorithm.evaluator.n_eval),
-            "curve": (n, np.minimum.accumulate(f))}
+    return {
+        "grid": np.nan,
+        "refined": float(res.F[0]) if feasible else np.inf,
+        "analyses": int(res.algorithm.evaluator.n_eval),
+        "curve": (n, np.minimum.accumulate(f)),
+    }
 
 
 def median_curve(curves: list, grid: np.ndarray) -> np.ndarray:
@@ -117,11 +128,18 @@ def median_curve(curves: list, grid: np.ndarray) -> np.ndarray:
 
 def study(variant: str, seeds: range, logs: Path, big: int) -> dict[str, list[dict]]:
     arms = {
-        "paper GA": lambda s: run_distga(f"paper-{variant}.toml", logs / f"paper-{variant}-{s}.h5", s, []),
+        "paper GA": lambda s: run_distga(
+            f"paper-{variant}.toml", logs / f"paper-{variant}-{s}.h5", s, []
+        ),
         "paper GA, hybrid's budget": lambda s: run_distga(
-            f"paper-{variant}.toml", logs / f"paper-{variant}-big-{s}.h5", s,
-            ["--set", f"ga.population={big}"]),
-        "hybrid": lambda s: run_distga(f"hybrid-{variant}.toml", logs / f"hybrid-{variant}-{s}.h5", s, []),
+            f"paper-{variant}.toml",
+            logs / f"paper-{variant}-big-{s}.h5",
+            s,
+            ["--set", f"ga.population={big}"],
+        ),
+        "hybrid": lambda s: run_distga(
+            f"hybrid-{variant}.toml", logs / f"hybrid-{variant}-{s}.h5", s, []
+        ),
     }
     out = {name: [arm(s) for s in seeds] for name, arm in arms.items()}
     budget = int(np.median([r["analyses"] for r in out["hybrid"]]))
@@ -148,19 +166,40 @@ def main() -> None:
         results = study(variant, range(1, args.seeds + 1), logs, args.big_population)
         grid = np.arange(0, 6001, 25)
         for name, runs in results.items():
-            final = np.array([r["refined"] if np.isfinite(r["refined"]) else r["grid"] for r in runs])
-            rows.append([variant, name, float(np.median(final)), float(final.min()),
-                         float(np.nanmedian([r["grid"] for r in runs])),
-                         int(np.median([r["analyses"] for r in runs])), len(runs)])
+            final = np.array(
+                [r["refined"] if np.isfinite(r["refined"]) else r["grid"] for r in runs]
+            )
+            rows.append(
+                [
+                    variant,
+                    name,
+                    float(np.median(final)),
+                    float(final.min()),
+                    float(np.nanmedian([r["grid"] for r in runs])),
+                    int(np.median([r["analyses"] for r in runs])),
+                    len(runs),
+                ]
+            )
             ax.plot(grid, median_curve([r["curve"] for r in runs], grid), label=name)
-        ax.set(title=f"{variant}: median over seeds", xlabel="analyses",
-               ylabel="best feasible f so far [m/s$^2$]")
+        ax.set(
+            title=f"{variant}: median over seeds",
+            xlabel="analyses",
+            ylabel="best feasible f so far [m/s$^2$]",
+        )
         lo = min(r[3] for r in rows if r[0] == variant)
         ax.set_ylim(lo * 0.995, lo * 1.12)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     save_figure(fig, out / "hybrid_convergence.png")
-    header = ["variant", "optimiser", "median f", "best f", "median grid f", "median analyses", "seeds"]
+    header = [
+        "variant",
+        "optimiser",
+        "median f",
+        "best f",
+        "median grid f",
+        "median analyses",
+        "seeds",
+    ]
     write_csv(out / "hybrid_study.csv", header, rows)
     (out / "hybrid_study.md").write_text(markdown(header, rows, digits=5) + "\n")
     print(markdown(header, rows, digits=5))
