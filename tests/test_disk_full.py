@@ -8,12 +8,16 @@ import subprocess
 import time
 
 import pytest
-from test_resume import JOB, SLOW, _same_as_reference, _spawn, _wait_generations, reference
+from test_resume import JOB, _same_as_reference, _spawn, _wait_generations, reference, slow_run
 
 from distga.cli import main
 from distga.runlog import RunReader
 
-__all__ = ["reference"]  # the module's fixture, shared
+__all__ = ["reference", "slow_run"]  # test_resume's fixtures, shared
+
+# the job of test_resume's slow_run (the reference), as arguments after JOB
+SLOW = ["--seed", "4", "--quiet", "--set", "problem.repeat=30"]
+SLOW += ["--set", "ga.population=40", "--set", "ga.max_generations=40"]
 
 
 @pytest.fixture
