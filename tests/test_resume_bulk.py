@@ -87,11 +87,12 @@ def test_resume_reads_each_row_once_and_gives_the_uninterrupted_history(logs, mo
     monkeypatch.setattr(hdf5, "read_rows", counted_bulk)
     assert main(["resume", str(cut), "--quiet"]) == 0
     monkeypatch.undo()
-    # what the resume needs, each read once in bulk (the check before the warm-up keeps
-    # the rows for the resume); nothing a chunk at a time
+    # every row once in bulk (the check before the warm-up reads the whole log to test its
+    # checksums, and keeps the rows for the resume); nothing a chunk at a time
     assert not through_hdf5, through_hdf5
+    assert set(bulk.values()) == {1}, bulk
     names = ("genomes", "objective", "constraints", "peaks", "diverged", "new_analyses")
-    assert dict(bulk) == {f"/populations/0/{k}": 1 for k in names}, bulk
+    assert {f"/populations/0/{k}" for k in names} <= set(bulk), bulk
     with RunReader(whole) as a, RunReader(cut) as b:
         assert a.generations == b.generations == TOTAL and a.status == b.status
         pa, pb = a.population(0), b.population(0)

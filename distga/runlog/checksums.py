@@ -51,13 +51,15 @@ def rows_crc(arrays: list[np.ndarray], n: int) -> np.ndarray:
     return np.fromiter((zlib.crc32(r) for r in rows), np.uint32, count=n)
 
 
-def first_bad_part(f, n: int, pops: list[list[np.ndarray]]) -> str | None:
+def first_bad_part(f, n: int, pops: list[list[np.ndarray]], read=None) -> str | None:
     """The first part of the open run log ``f`` whose checksum fails, in words, or None
     (none does, or the log has no checksums). ``n``: its committed generations;
-    ``pops``: each population's first ``n`` rows, its datasets in the checksums' order."""
+    ``pops``: each population's first ``n`` rows, its datasets in the checksums' order;
+    ``read(ds, n)``: the first ``n`` rows of a dataset (the reader's bulk read)."""
     if CHECKSUMS not in f or n == 0:
         return None
-    sums = f[CHECKSUMS][:n]
+    read = read or (lambda ds, n: ds[:n])
+    sums = read(f[CHECKSUMS], n)
     if sums.shape[0] < n:
         return f"the checksums of generations {sums.shape[0] + 1}..{n} (missing)"
     k = len(pops)
@@ -66,7 +68,7 @@ def first_bad_part(f, n: int, pops: list[list[np.ndarray]]) -> str | None:
         if row is not None:
             return f"generation {row + 1} of population {i}"
     t = f["timing"]
-    row = first_bad_row([t[name][:n] for name in TIMING_ORDER], sums[:, k])
+    row = first_bad_row([read(t[name], n) for name in TIMING_ORDER], sums[:, k])
     if row is not None:
         return f"the timing of generation {row + 1}"
     if "migration_rng_state" in f:

@@ -894,7 +894,7 @@ def _open_swmr(p: Path) -> h5py.File:
     """Open ``p`` read-only as a SWMR reader that gives up on a damaged metadata block
     within ``SWMR_READ_ATTEMPTS`` tries, instead of for ever."""
     fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
-    fapl.set_fclose_degree(h5py.h5f.CLOSE_STRONG)
+    fapl.set_fclose_degree(h5py.h5f.CLOSE_WEAK)  # h5py's own: a second open must match
     fapl.set_file_locking(False, True)
     setter = _read_attempts_setter()
     if setter is not None:
@@ -1057,8 +1057,15 @@ class RunReader:
         _kept.clear()
         try:
             version = self._version()
+            # a log with checksums is read whole, once: the resume's rows come from it
+            full = CHECKSUMS in self.f and self.generations
+            pops = []
             for i in range(self.n_islands):
-                rows = self.resume_rows(i)
+                if full:
+                    pops.append(self.population(i))
+                    rows = {k: pops[-1][k] for k in (*RESUME_FIELDS, "new_analyses")}
+                else:
+                    rows = self.resume_rows(i)
                 if keep:
                     _kept[version, i] = rows
                 if self.generations:
@@ -1068,7 +1075,7 @@ class RunReader:
             if self.n_islands > 1 and self.generations:
                 self.migration_rng_state(self.generations)
             json.loads(self.attrs["names"])
-            self.check_sums()
+            self.check_sums(pops if full else None)
         except DAMAGED as e:
             _kept.clear()
             raise RunLogError(f"{self.path}: a damaged run log ({type(e).__name__}: {e})") from None
@@ -1081,7 +1088,7 @@ class RunReader:
         if pops is None and CHECKSUMS in self.f and n:
             pops = [self.population(i) for i in range(self.n_islands)]
         bad = checksums.first_bad_part(
-            self.f, n, [[p[k] for k in _PER_GENERATION] for p in pops or []]
+            self.f, n, [[p[k] for k in _PER_GENERATION] for p in pops or []], self._rows
         )
         if bad is not None:
             raise RunLogError(
