@@ -12,6 +12,8 @@ from distga import cli
 from distga.config import load_job
 from distga.runlog import LogInUse, RunReader
 
+pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the fast tier not
+
 ACTIVE = str(REPO / "jobs" / "paper-active.toml")
 QUICK = ["--set", "ga.population=30", "--set", "ga.max_generations=6", "--quiet"]
 

@@ -13,6 +13,8 @@ from test_resume import JOB, _same_as_reference, _spawn, _wait_generations, refe
 from distga.cli import main
 from distga.runlog import RunReader
 
+pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the fast tier not
+
 __all__ = ["reference", "slow_run"]  # test_resume's fixtures, shared
 
 # the job of test_resume's slow_run (the reference), as arguments after JOB

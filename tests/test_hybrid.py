@@ -163,6 +163,7 @@ def reference(tmp_path_factory):
     return _refinement(_run(tmp_path_factory.mktemp("hybrid"), "ref"))
 
 
+@pytest.mark.slow
 def test_a_hybrid_run_logs_its_refinement_and_reports_both_designs(tmp_path, reference, capsys):
     rows, refined, best, analyses_attr, analyses = reference
     assert set(np.unique(rows["phase"])) == {0, 1, 2}  # grid, continuous, regrid
@@ -181,6 +182,7 @@ def test_a_hybrid_run_logs_its_refinement_and_reports_both_designs(tmp_path, ref
     assert "refined f = " in text and "off the grid" in text and f"{analyses} analyses" in text
 
 
+@pytest.mark.slow
 def test_the_cache_only_saves_analyses(tmp_path, reference):
     off = _refinement(_run(tmp_path, "nocache", "--set", 'cache.scope="none"'))
     _same(off, reference)
@@ -193,6 +195,7 @@ def test_the_refinement_is_the_same_on_any_number_of_ranks(tmp_path, reference, 
     _same(_refinement(_run(tmp_path, f"n{ranks}", ranks=ranks)), reference)
 
 
+@pytest.mark.slow
 def test_an_interrupted_refinement_resumes_to_the_uninterrupted_result(tmp_path, reference):
     job = load_job(JOB, seed=3)
     out = tmp_path / "cut.h5"

@@ -5,9 +5,12 @@ import signal
 import subprocess
 import time
 
+import pytest
 from mpi_util import REPO, distga_cmd, wait_for_writer
 
 from distga.runlog import UNFINISHED, RunReader
+
+pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the fast tier not
 
 ACTIVE = str(REPO / "jobs" / "paper-active.toml")
 # about a second a generation: the kill lands well inside the one after the signal

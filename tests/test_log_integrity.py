@@ -17,6 +17,8 @@ from mpi_util import REPO
 from distga.cli import main
 from distga.runlog import LogInUse, RunLogError, RunReader, RunWriter, locked, repair
 
+pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the fast tier not
+
 JOB = str(REPO / "jobs" / "paper-active.toml")
 RING = str(REPO / "jobs" / "islands-ring.toml")
 # about 0.1 s a generation (repeat), so that a run can be caught while it runs

@@ -13,6 +13,8 @@ from distga.config import job_from_text
 from distga.runlog import RunReader, RunWriter, hdf5
 from distga.runlog.hdf5 import read_rows
 
+pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the fast tier not
+
 JOB = str(REPO / "jobs" / "paper-active.toml")
 # long enough that the cache is rebuilt in several blocks (driver.RESTORE_BLOCK = 256)
 TOTAL, CUT = 600, 520

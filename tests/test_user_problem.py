@@ -17,6 +17,8 @@ from distga.config import JobError, job_from_text
 from distga.problems import UserProblem, make_problem
 from distga.runlog import RunReader
 
+pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the fast tier not
+
 EXAMPLE = str(REPO / "examples" / "quarter-car.toml")
 ON_PATH = {"PYTHONPATH": os.pathsep.join([str(REPO / "examples"), str(REPO / "tests")])}
 FIELDS = ("genomes", "designs", "objective", "constraints", "peaks", "fitness", "new_analyses")
