@@ -70,9 +70,9 @@ def hybrid_keys() -> dict[str, Key]:
     applied at job load)."""
     from .hybrid import HybridConfig
 
-    kinds = {"bool": bool, "int": int, "float": float}
+    kinds = HybridConfig.kinds()
     return {
-        f.name: Key(kinds[str(f.type)], f.default, HybridConfig.ALLOWED[f.name])
+        f.name: Key(kinds[f.name], f.default, HybridConfig.ALLOWED[f.name])
         for f in dataclasses.fields(HybridConfig)
     }
 

@@ -69,7 +69,7 @@ class HybridStage:
         self.replay: list[dict] = []
         self.step = 0
         self.analysed = 0  # the refinement's analyses so far (replayed ones included)
-        self.rows = 0
+        self.phase, self.phase_best, self.phase_counts = None, None, [0, 0, 0.0]
         self.peaks: dict[bytes, np.ndarray] = {}
         self.ran = False
         self.base = 0
@@ -88,7 +88,6 @@ class HybridStage:
         cuts = np.flatnonzero(np.diff(steps)) + 1
         for part in np.split(np.arange(len(steps)), cuts):
             self.replay.append({k: v[part] for k, v in rows.items() if k != "phases"})
-        self.rows = len(steps)
 
     # -- the refinement -----------------------------------------------------
     def run(self, writer, base_analyses: int) -> HybridResult:
@@ -130,7 +129,7 @@ class HybridStage:
     def _track(self, phase, e: Evaluation, analysed, seconds, line: bool) -> None:
         """Keep the phase's best and its counts; one progress line a grid sweep or a
         continuous iteration (its difference batch)."""
-        if phase != getattr(self, "phase", None):
+        if phase != self.phase:
             self.phase, self.phase_best, self.phase_counts = phase, None, [0, 0, 0.0]
         b = int(np.lexsort((np.arange(len(e.objective)), e.objective, ~e.feasible))[0])
         mine = (float(e.objective[b]), bool(e.feasible[b]))
@@ -161,26 +160,20 @@ class HybridStage:
             return e, analysed
         todo, keys = self.designs.split(designs)
         analysed = np.zeros(len(designs), bool)
+        analysed[todo] = True
+        fresh = {}
         if todo:
             got = self.analyse(designs[todo])
             for j, i in enumerate(todo):
-                row = (got.objective[j], got.constraints[j], got.peaks[j], got.diverged[j])
-                if self.designs.keep:
-                    self.designs.rows[keys[i]] = row
-                analysed[i] = True
-        fresh = {keys[i]: j for j, i in enumerate(todo)}
-        rows = [
-            (
-                got.objective[fresh[k]],
-                got.constraints[fresh[k]],
-                got.peaks[fresh[k]],
-                got.diverged[fresh[k]],
-            )
-            if k in fresh
-            else self.designs.rows[k]
-            for k in keys
-        ]
-        return _evaluation(rows), analysed
+                fresh[keys[i]] = (
+                    got.objective[j],
+                    got.constraints[j],
+                    got.peaks[j],
+                    got.diverged[j],
+                )
+            if self.designs.keep:
+                self.designs.rows.update(fresh)
+        return _evaluation([fresh.get(k) or self.designs.rows[k] for k in keys]), analysed
 
     def _remember_peaks(self, designs, e: Evaluation) -> None:
         for x, p in zip(designs, e.peaks):
@@ -206,7 +199,6 @@ class HybridStage:
             "step": np.full(n, step, np.int64),
         }
         self.pending.append(rows)
-        self.rows += n
         if time.monotonic() - self.flushed_at > FLUSH_SECONDS:
             self.flush()
 

@@ -46,10 +46,11 @@ class Point:
         """Objective, constraints and peaks at the rows of ``U``; unseen rows in one batch."""
         X = self.designs(np.atleast_2d(U))
         keys = [x.tobytes() for x in X]
-        todo = list(
-            {k: i for i, k in reversed(list(enumerate(keys))) if k not in self.seen}.values()
-        )
-        todo.sort()
+        todo, asked = [], set()  # the first row of each design not seen yet
+        for i, k in enumerate(keys):
+            if k not in self.seen and k not in asked:
+                asked.add(k)
+                todo.append(i)
         if todo:
             if self.spent():
                 raise BudgetSpent

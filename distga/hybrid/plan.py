@@ -72,13 +72,19 @@ class HybridConfig:
         "regrid_steps": "an integer >= 0: sweeps of that search at most",
     }
 
+    @classmethod
+    def kinds(cls) -> dict[str, type]:
+        """Each setting's type (bool, int or float), from the fields' annotations."""
+        types = {"bool": bool, "int": int, "float": float}
+        return {f.name: types[str(f.type)] for f in dataclasses.fields(cls)}
+
     def __post_init__(self) -> None:
         def bad(key, allowed, value):
             raise ValueError(f"hybrid.{key} must be {allowed}; got {value!r}")
 
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            kind = {"bool": bool, "int": int, "float": float}[str(f.type)]
+            kind = self.kinds()[f.name]
             if kind is float and isinstance(v, int) and not isinstance(v, bool):
                 v = float(v)
             if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
@@ -189,7 +195,8 @@ def _continuous(found, grid: Grid, config: HybridConfig, ev, asked, path: list):
     """SLSQP from the distinct grid results, best first; each start may ask for an equal
     share of the evaluations left (``asked()``: those asked for so far)."""
     starts, seen = [], set()
-    for i in sorted(range(len(found)), key=lambda i: _rank_key(found[i])):
+    order = rank(np.array([f for _, f, _ in found]), np.array([g for _, _, g in found]))
+    for i in order:
         key = found[i][0].tobytes()
         if key not in seen:
             seen.add(key)
@@ -215,9 +222,3 @@ def _continuous(found, grid: Grid, config: HybridConfig, ev, asked, path: list):
         if r is not None and (refined is None or better(r[1], r[2], refined[1], refined[2])):
             refined = r
     return refined
-
-
-def _rank_key(item) -> tuple[float, float]:
-    _, f, g = item
-    v = float(np.maximum(g, 0).sum())
-    return (1.0, v) if v > 0 else (0.0, f)
