@@ -213,17 +213,12 @@ class Runner:
     def _restore(self, reader: RunReader, rng: np.random.Generator) -> Generation:
         if reader.generations < 1:
             raise ValueError(f"{reader.path}: no complete generation to resume from")
+        data = reader.resume_rows(0)
         gen = restore_population(
-            reader, 0, self.cached, self.encoding, self.config, self.fitness_config, rng
+            reader, 0, self.cached, self.encoding, self.config, self.fitness_config, rng, data
         )
-        if self.stage is not None:
-            data = {k: reader.dataset(0, k) for k in ("genomes", "objective", "constraints")}
-            for i in range(reader.generations):
-                self.stage.archive.add(
-                    self.encoding.levels(data["genomes"][i]),
-                    data["objective"][i],
-                    data["constraints"][i],
-                )
+        if self.stage is not None:  # its archive from every generation, as the run fed it
+            self.stage.add_generation(_flat(data["genomes"]), _evaluations(data, slice(None)))
             self.stage.restore(reader.refinement())
         best = reader.best()
         self.best = {
@@ -448,12 +443,14 @@ def restore_population(
     config,
     fitness_config,
     rng,
+    data: dict | None = None,
 ) -> Generation:
     """One population's state after the last logged generation: its cache rebuilt from the
     log (every generation for scope ``run``, the last for ``generation``), its analysis
-    count, its RNG stream, and the last generation assessed again."""
+    count, its RNG stream, and the last generation assessed again. ``data``: the rows of
+    ``reader.resume_rows(island)``, if already read."""
     g = reader.generations
-    data = reader.resume_rows(island)
+    data = reader.resume_rows(island) if data is None else data
     scope = cached.cache.scope
     if scope != "none":
         # generations together (the cache keeps each genome's first row, as one at a time)
