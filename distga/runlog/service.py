@@ -536,8 +536,7 @@ class WriterProcess:
     def append_refinement(self, rows: dict, analyses: int) -> None:
         """Commit a batch of the hybrid's refinement rows (sent at once)."""
         self._call("append_refinement", rows, analyses, reply=True)
-        while self._waiting > LAG:
-            self._answers(keep=self._waiting - 1)
+        self._keep_up()
 
     def set_best(self, **values) -> None:
         """Overwrite the ``best`` record's fields (``RunWriter.set_best``)."""
@@ -560,6 +559,11 @@ class WriterProcess:
         if last:
             return
         self._flush()
+        self._keep_up()
+
+    def _keep_up(self) -> None:
+        """Wait only while the writer is behind by more than ``LAG`` messages or by one
+        sent over ``LAG_SECONDS`` ago."""
         now = time.perf_counter()
         while self._waiting > LAG or (self._waiting and now - self._sent[0] > LAG_SECONDS):
             self._answers(keep=self._waiting - 1)
