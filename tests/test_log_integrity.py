@@ -7,12 +7,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 
 import h5py
 import numpy as np
 import pytest
 from mpi_util import REPO
+from test_resume import _wait_generations
 
 from distga.cli import main
 from distga.runlog import LogInUse, RunLogError, RunReader, RunWriter, locked, repair
@@ -37,20 +37,6 @@ def _spawn(args):
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
         start_new_session=True,
     )
-
-
-def _wait_generations(path, k, proc, timeout=120):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.communicate()
-        try:
-            with RunReader(path) as r:
-                if r.generations >= k:
-                    return
-        except RunLogError:
-            pass
-        time.sleep(0.05)
-    raise AssertionError("the run did not progress")
 
 
 @pytest.fixture(scope="module")

@@ -79,6 +79,22 @@ def _frozen_run(out, stall: float, n, freeze):
     return p, pid
 
 
+def _sigterm_while_frozen(out, n, freeze) -> None:
+    """A run whose process ``freeze(out)`` is frozen (no stall limit in sight), then
+    SIGTERM (to mpiexec, which forwards it to the ranks): it must exit 75 within 10 s."""
+    p, pid = _frozen_run(out, 600, n, freeze)
+    try:
+        time.sleep(1.0)  # rank 0 is waiting for the frozen process by now
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        _, err = _finish(p)
+        took = time.monotonic() - t0
+    finally:
+        _release(pid)
+    assert p.returncode == 75, err
+    assert took < 10, took
+
+
 @pytest.mark.mpi
 def test_a_frozen_worker_ends_the_run_naming_its_rank(tmp_path, reference):
     out = tmp_path / "w.h5"
@@ -98,17 +114,7 @@ def test_a_frozen_worker_ends_the_run_naming_its_rank(tmp_path, reference):
 @pytest.mark.mpi
 def test_sigterm_during_a_worker_stall_exits_75_soon(tmp_path, reference):
     out = tmp_path / "t.h5"
-    p, pid = _frozen_run(out, 600, 2, lambda o: _rank_pid(o, 1))
-    try:
-        time.sleep(1.0)  # the master is waiting for the frozen worker by now
-        t0 = time.monotonic()
-        p.send_signal(signal.SIGTERM)  # to mpiexec, which forwards it to the ranks
-        _, err = _finish(p)
-        took = time.monotonic() - t0
-    finally:
-        _release(pid)
-    assert p.returncode == 75, err
-    assert took < 10, took
+    _sigterm_while_frozen(out, 2, lambda o: _rank_pid(o, 1))
     with RunReader(out) as r:
         assert r.status == "interrupted" and r.generations >= 3
     _resume_matches(out, reference)
@@ -133,17 +139,7 @@ def test_a_frozen_writer_ends_the_run_naming_it(tmp_path, reference):
 @pytest.mark.parametrize("n", [None, pytest.param(2, marks=pytest.mark.mpi)])
 def test_sigterm_during_a_writer_stall_exits_75_soon(tmp_path, reference, n):
     out = tmp_path / "s.h5"
-    p, pid = _frozen_run(out, 600, n, _writer_pid)
-    try:
-        time.sleep(1.0)  # rank 0 is waiting for the frozen writer by now
-        t0 = time.monotonic()
-        p.send_signal(signal.SIGTERM)
-        _, err = _finish(p)
-        took = time.monotonic() - t0
-    finally:
-        _release(pid)
-    assert p.returncode == 75, err
-    assert took < 10, took
+    _sigterm_while_frozen(out, n, _writer_pid)
     wait_for_writer(out)
     with RunReader(out) as r:
         assert r.generations >= 3
