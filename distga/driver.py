@@ -24,7 +24,7 @@ from .config import Job, job_from_text
 from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
-from .hybrid import PHASES
+from .hybrid import PHASES, better
 from .hybrid_stage import HybridStage, grid_best_record
 from .problems import Evaluation, make_problem
 from .protocols import Evaluator
@@ -287,10 +287,9 @@ class Runner:
                     break
                 t0 = time.perf_counter()
             else:
-                status, reason = _status_of(gen.stop_reason), gen.stop_reason
                 if self.stage is not None:
                     self._refine(writer, gen)
-                    status, reason = _status_of(gen.stop_reason), gen.stop_reason
+                status, reason = _status_of(gen.stop_reason), gen.stop_reason
         except Interrupted:
             status, reason = "interrupted", "signal (generation in flight dropped)"
         except KeyboardInterrupt:
@@ -330,14 +329,7 @@ class Runner:
                 result, self.encoding, self.fitness_config, 0, gen.generation, peaks
             )
             writer.set_best(**self.best)
-        if result.refined is not None:
-            x, f, g = result.refined
-            self.refined = {
-                "design": x,
-                "objective": f,
-                "constraints": g,
-                "feasible": bool(np.all(g <= 0)),
-            }
+        self.refined = self.stage.refined
 
     def _result(self, status, reason, generations, seconds) -> RunResult:
         return RunResult(
@@ -549,8 +541,6 @@ def _beats(f: float, g: np.ndarray, best: dict | None) -> bool:
     record (feasibility first, then the objective; a tie keeps the record)."""
     if best is None:
         return True
-    from .hybrid import better
-
     return better(f, g, best["objective"], np.asarray(best["constraints"]))
 
 

@@ -72,6 +72,7 @@ class HybridStage:
         self.phase, self.phase_best, self.phase_counts = None, None, [0, 0, 0.0]
         self.peaks: dict[bytes, np.ndarray] = {}
         self.ran = False
+        self.refined: dict | None = None  # the refined design's record, once it ran
         self.base = 0
 
     # -- the GA's part ------------------------------------------------------
@@ -102,7 +103,13 @@ class HybridStage:
             self.flush()
         if result.refined is not None:
             x, f, g = result.refined
-            writer.set_refined(x, f, g, bool(np.all(g <= 0)))
+            self.refined = {
+                "design": x,
+                "objective": f,
+                "constraints": g,
+                "feasible": bool(np.all(g <= 0)),
+            }
+            writer.set_refined(**self.refined)
         writer.set_analyses(self.total)
         return result
 
