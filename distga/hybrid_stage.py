@@ -17,7 +17,6 @@ from .cache import CachedEvaluation
 from .evaluators.serial import Interrupted
 from .ga import Encoding
 from .hybrid import PHASES, EliteArchive, HybridConfig, HybridResult, refine
-from .hybrid.plan import Grid
 from .problems import Evaluation
 
 FLUSH_SECONDS = 0.25
@@ -95,10 +94,9 @@ class HybridStage:
         """Refine, committing each batch to ``writer``; ``base_analyses``: the GA's."""
         self.base, self.ran = base_analyses, True
         self.writer = writer
-        grid = Grid(self.encoding.lower, self.encoding.upper, self.encoding.n_levels)
         self.pending, self.flushed_at = [], time.monotonic()
         try:
-            result = refine(self.archive.elites(), grid, self.config, self._evaluate)
+            result = refine(self.archive.elites(), self.encoding, self.config, self._evaluate)
         finally:
             self.flush()
         if result.refined is not None:

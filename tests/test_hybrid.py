@@ -15,10 +15,10 @@ from distga.cli import main
 from distga.config import load_job
 from distga.driver import Runner
 from distga.evaluators import SerialEvaluator
+from distga.ga import Encoding
 from distga.hybrid import EliteArchive, HybridConfig, refine
 from distga.hybrid.continuous import slsqp_refine
 from distga.hybrid.grid import grid_search, neighbourhood
-from distga.hybrid.plan import Grid
 from distga.problems import make_problem
 from distga.runlog import RunReader
 
@@ -102,7 +102,7 @@ def test_elite_archive_keeps_the_best_distinct_feasible_designs():
 
 def _suspension_refine(config, seed_designs):
     p = make_problem({"problem": "suspension", "variant": "active"})
-    grid = Grid(p.lower, p.upper, 64)
+    grid = Encoding(p.lower, p.upper, bits=6)  # the 64-level grid
     asked = []
 
     def ev(X, phase, levels):

@@ -6,8 +6,8 @@ Pseudocode of ``refine``::
     grid    <- grid_search from each elite                        # phase "grid"
     for each distinct grid result, best first, while evaluations remain:
         refined <- slsqp_refine from it, off the grid              # phase "continuous"
-    grid    <- grid_search from the best corner of the refined design's grid cell
-               (every corner in one batch)                          # phase "regrid"
+    grid    <- grid_search from the best of the grid points nearest the SLSQP iterates
+               and the corners of the refined design's cell (one batch) # phase "regrid"
     return the best grid design and the best refined design (feasibility first)
 """
 
@@ -22,6 +22,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..ga.encoding import Encoding
 from .continuous import slsqp_refine
 from .elites import better, rank
 from .grid import grid_search
@@ -105,32 +106,28 @@ class HybridResult:
     refined: tuple[np.ndarray, float, np.ndarray] | None  # design, f, g
 
 
-class Grid:
-    """The GA's grid: ``n_levels`` evenly spaced levels of each variable."""
+def _fractional_levels(grid: Encoding, design: np.ndarray) -> np.ndarray:
+    """``design``'s position on ``grid`` in levels, inside 0..n_levels-1 (not rounded)."""
+    u = (design - grid.lower) / (grid.upper - grid.lower) * (grid.n_levels - 1)
+    return np.clip(u, 0, grid.n_levels - 1)
 
-    def __init__(self, lower: np.ndarray, upper: np.ndarray, n_levels: int) -> None:
-        self.lower, self.upper, self.n_levels = lower, upper, n_levels
 
-    def values(self, levels: np.ndarray) -> np.ndarray:
-        return self.lower + (self.upper - self.lower) * (levels / (self.n_levels - 1))
+def nearest_levels(grid: Encoding, design: np.ndarray) -> np.ndarray:
+    """The levels nearest to ``design``."""
+    return np.rint(_fractional_levels(grid, design)).astype(np.int64)
 
-    def nearest(self, design: np.ndarray) -> np.ndarray:
-        """The levels nearest to ``design``."""
-        u = (design - self.lower) / (self.upper - self.lower) * (self.n_levels - 1)
-        return np.clip(np.rint(u), 0, self.n_levels - 1).astype(np.int64)
 
-    def corners(self, design: np.ndarray) -> np.ndarray:
-        """(k, n_var) the levels of every corner of the grid cell holding ``design``
-        (each variable's level below and above it; one where it is on a level)."""
-        u = (design - self.lower) / (self.upper - self.lower) * (self.n_levels - 1)
-        u = np.clip(u, 0, self.n_levels - 1)
-        options = [sorted({int(np.floor(x)), int(np.ceil(x))}) for x in u]
-        return np.array(list(itertools.product(*options)), dtype=np.int64)
+def cell_corners(grid: Encoding, design: np.ndarray) -> np.ndarray:
+    """(k, n_var) the levels of every corner of the grid cell holding ``design``
+    (each variable's level below and above it; one where it is on a level)."""
+    u = _fractional_levels(grid, design)
+    options = [sorted({int(np.floor(x)), int(np.ceil(x))}) for x in u]
+    return np.array(list(itertools.product(*options)), dtype=np.int64)
 
 
 def refine(
     elites: list[tuple[np.ndarray, float, np.ndarray]],
-    grid: Grid,
+    grid: Encoding,
     config: HybridConfig,
     evaluate: Callable[[np.ndarray, str, np.ndarray | None], object],
 ) -> HybridResult:
@@ -177,7 +174,9 @@ def refine(
     if config.continuous:
         refined = _continuous(found, grid, config, batch("continuous"), lambda: asked[0], path)
     if refined is not None and config.regrid:  # outside the evaluations
-        near = np.vstack([grid.corners(refined[0])] + [grid.nearest(x)[None] for x in path])
+        near = np.vstack(
+            [cell_corners(grid, refined[0])] + [nearest_levels(grid, x)[None] for x in path]
+        )
         _, first = np.unique(near, axis=0, return_index=True)
         near = near[np.sort(first)]
         e = on_grid("regrid")(near)
@@ -191,7 +190,7 @@ def refine(
     return HybridResult(best, refined)
 
 
-def _continuous(found, grid: Grid, config: HybridConfig, ev, asked, path: list):
+def _continuous(found, grid: Encoding, config: HybridConfig, ev, asked, path: list):
     """SLSQP from the distinct grid results, best first; each start may ask for an equal
     share of the evaluations left (``asked()``: those asked for so far)."""
     starts, seen = [], set()

@@ -1174,7 +1174,7 @@ def _closed_clean(path: Path) -> bool:
             if name in f:
                 lengths.append(f[name].shape[0])
         m = f["migrations"]
-        cut = set(refinement.committed_lengths(f)) <= {0}
+        cut = set(refinement.rows_past_marker(f)) <= {0}
         return cut and set(lengths) <= {n} and (m.shape[0] == 0 or int(m["generation"].max()) <= n)
 
 

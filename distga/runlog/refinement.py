@@ -103,8 +103,8 @@ def trim(f: h5py.File) -> None:
                 ds.resize(n, axis=0)
 
 
-def committed_lengths(f: h5py.File) -> list[int]:
-    """The row counts that must equal the marker in a cleanly closed log."""
+def rows_past_marker(f: h5py.File) -> list[int]:
+    """Each refinement dataset's rows past the commit marker (none in a cleanly closed log)."""
     if GROUP not in f:
         return []
     return [ds.shape[0] - int(f.attrs[MARKER]) for ds in f[GROUP].values()]
