@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -24,6 +25,31 @@ def _launcher() -> tuple[str, ...]:
 def mpiexec() -> list[str]:
     """The mpiexec of this environment (the MPI wheel's), with the flags it needs."""
     return list(_launcher())
+
+
+def open_mpi() -> bool:
+    """Whether this environment's launcher is Open MPI's."""
+    return "--oversubscribe" in mpiexec()
+
+
+def stop_signal():
+    """SIGTERM, or SIGUSR1 under Open MPI, whose launcher kills its ranks on SIGTERM and
+    exits 1 (docs/parallel.md); SIGUSR1 it passes on and returns the ranks' 75."""
+    import signal
+
+    return signal.SIGUSR1 if open_mpi() else signal.SIGTERM
+
+
+def own_lines(stderr: str) -> list[str]:
+    """The non-blank lines of ``stderr`` less the launcher's own banners (Open MPI frames
+    its "exited with non-zero status" notice in lines of dashes)."""
+    lines, inside = [], False
+    for ln in stderr.splitlines():
+        if re.fullmatch(r"-{40,}", ln.strip()):
+            inside = not inside
+        elif ln.strip() and not inside:
+            lines.append(ln)
+    return lines
 
 
 def distga_cmd() -> list[str]:

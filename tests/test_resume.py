@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from mpi_util import REPO, mpiexec, wait_for_writer
+from mpi_util import REPO, mpiexec, stop_signal, wait_for_writer
 
 from distga.cli import main
 from distga.runlog import RunReader
@@ -79,11 +79,6 @@ def _same_as_reference(path, reference):
         assert r.best()["objective"] == best["objective"]
 
 
-def _stop_signal():
-    """SIGTERM, or SIGUSR1 under Open MPI, whose mpirun kills its ranks on SIGTERM."""
-    return signal.SIGUSR1 if "--oversubscribe" in mpiexec() else signal.SIGTERM
-
-
 @pytest.mark.mpi
 def test_repeats_of_the_signal_within_a_second_keep_exit_75(tmp_path, slow_run):
     """A scheduler and mpiexec both deliver the time-limit signal: repeats within the
@@ -94,7 +89,7 @@ def test_repeats_of_the_signal_within_a_second_keep_exit_75(tmp_path, slow_run):
     _wait_generations(out, 3, p)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 0.9 and p.poll() is None:
-        p.send_signal(_stop_signal())  # to mpiexec, which forwards it to the ranks
+        p.send_signal(stop_signal())  # to mpiexec, which forwards it to the ranks
         time.sleep(0.05)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 75, err
@@ -119,7 +114,7 @@ def test_sigterm_then_resume_gives_the_uninterrupted_run(
     p = _spawn([*slow_run, "--out", str(out)], n=ranks)
     _wait_generations(out, 5, p)
     t0 = time.monotonic()
-    os.killpg(p.pid, _stop_signal()) if ranks else p.send_signal(signal.SIGTERM)
+    os.killpg(p.pid, stop_signal()) if ranks else p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=30)
     assert time.monotonic() - t0 < 10
     assert p.returncode == 75, err

@@ -8,7 +8,7 @@ import subprocess
 import time
 
 import pytest
-from mpi_util import wait_for_writer
+from mpi_util import stop_signal, wait_for_writer
 from test_resume import JOB, _same_as_reference, _spawn, _wait_generations, reference, slow_run
 
 from distga.cli import main
@@ -80,13 +80,13 @@ def _frozen_run(out, stall: float, n, freeze):
 
 
 def _sigterm_while_frozen(out, n, freeze) -> None:
-    """A run whose process ``freeze(out)`` is frozen (no stall limit in sight), then
-    SIGTERM (to mpiexec, which forwards it to the ranks): it must exit 75 within 10 s."""
+    """A run whose process ``freeze(out)`` is frozen (no stall limit in sight), then the
+    stop signal (to mpiexec, which forwards it to the ranks): it must exit 75 within 10 s."""
     p, pid = _frozen_run(out, 600, n, freeze)
     try:
         time.sleep(1.0)  # rank 0 is waiting for the frozen process by now
         t0 = time.monotonic()
-        p.send_signal(signal.SIGTERM)
+        p.send_signal(stop_signal() if n else signal.SIGTERM)
         _, err = _finish(p)
         took = time.monotonic() - t0
     finally:

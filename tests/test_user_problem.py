@@ -3,14 +3,13 @@ example on 1 and 2 ranks with the cache, the log and resume, and every bad class
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
-from mpi_util import REPO, mpiexec, run
+from mpi_util import REPO, mpiexec, own_lines, run, stop_signal
 
 from distga.cli import main
 from distga.config import JobError, job_from_text
@@ -115,7 +114,7 @@ def test_the_example_interrupted_on_2_ranks_resumes_to_the_uninterrupted_run(tmp
         except Exception:  # not made yet, or being made
             pass
         time.sleep(0.05)
-    os.killpg(p.pid, signal.SIGTERM)
+    os.killpg(p.pid, stop_signal())
     _, err = p.communicate(timeout=60)
     assert p.returncode == 75, err
     with RunReader(out) as r:
@@ -240,8 +239,7 @@ def test_a_class_that_cannot_be_built_on_a_worker_ends_every_rank(tmp_path):
     )
     assert p.returncode == 1, p.stderr
     assert time.monotonic() - t0 < 60
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
-    assert lines == [
+    assert own_lines(p.stderr) == [
         "distga: error: rank 1: problem.class 'user_problems:Bowl': building it with "
         "problem.params raised RuntimeError: Bowl cannot be built on rank 1"
     ], p.stderr
