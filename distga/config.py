@@ -375,11 +375,6 @@ def _cross_checks(v: dict, new: bool = True) -> None:
             f"islands.count: {isl['count']} is out of range; allowed: an integer in "
             f"1..{MAX_ISLANDS}"
         )
-    if v["hybrid"]["enabled"] and isl["count"] > 1:
-        raise JobError(
-            "hybrid.enabled: the refinement runs on one population; allowed: "
-            "islands.count = 1 with hybrid.enabled = true"
-        )
     try:
         from .hybrid import HybridConfig
 

@@ -24,8 +24,8 @@ from .config import Job, job_from_text
 from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, assess, evolve
 from .ga.engine import warm_up as ga_warm_up
-from .hybrid import PHASES, better
-from .hybrid_stage import HybridStage, grid_best_record
+from .hybrid import PHASES
+from .hybrid_stage import HybridStage, refine_populations
 from .problems import Evaluation, make_problem
 from .protocols import Evaluator
 from .runlog import UNFINISHED, RunReader, WriterProcess, repair, writer_process
@@ -217,9 +217,8 @@ class Runner:
         gen = restore_population(
             reader, 0, self.cached, self.encoding, self.config, self.fitness_config, rng, data
         )
-        if self.stage is not None:  # its archive from every generation, as the run fed it
-            self.stage.add_generation(_flat(data["genomes"]), _evaluations(data, slice(None)))
-            self.stage.restore(reader.refinement())
+        if self.stage is not None:
+            restore_stage(self.stage, reader, data)
         best = reader.best()
         self.best = {
             k: (np.asarray(v) if isinstance(v, np.ndarray) else v) for k, v in best.items()
@@ -322,14 +321,15 @@ class Runner:
 
     def _refine(self, writer, gen: Generation) -> None:
         """The hybrid's refinement after the GA's last generation ``gen``."""
-        result = self.stage.run(writer, self.cached.total_new)
-        if result.grid is not None and _beats(result.grid[2], result.grid[3], self.best):
-            peaks = self.stage.peaks_of(result.grid[1])
-            self.best = grid_best_record(
-                result, self.encoding, self.fitness_config, 0, gen.generation, peaks
-            )
-            writer.set_best(**self.best)
-        self.refined = self.stage.refined
+        self.best, self.refined, _ = refine_populations(
+            [self.stage],
+            writer,
+            self.cached.total_new,
+            self.best,
+            self.encoding,
+            self.fitness_config,
+            gen.generation,
+        )
 
     def _result(self, status, reason, generations, seconds) -> RunResult:
         return RunResult(
@@ -457,6 +457,14 @@ def restore_population(
     )
 
 
+def restore_stage(stage: HybridStage, reader: RunReader, data: dict) -> None:
+    """A population's hybrid stage as the run left it: its archive from every logged
+    generation (``data``: the population's ``resume_rows``), as the run fed it, and
+    the refinement batches the log holds, to replay."""
+    stage.add_generation(_flat(data["genomes"]), _evaluations(data, slice(None)))
+    stage.restore(reader.refinement())
+
+
 def _flat(a: np.ndarray) -> np.ndarray:
     """Generations x designs x ... as one row a design."""
     return a.reshape(-1, *a.shape[2:])
@@ -534,14 +542,6 @@ def improved_best(gen: Generation, best: dict | None, island: int) -> dict | Non
         "population": island,
         "feasible": feasible,
     }
-
-
-def _beats(f: float, g: np.ndarray, best: dict | None) -> bool:
-    """Whether a design of objective ``f`` and constraints ``g`` beats the ``best``
-    record (feasibility first, then the objective; a tie keeps the record)."""
-    if best is None:
-        return True
-    return better(f, g, best["objective"], np.asarray(best["constraints"]))
 
 
 def best_candidate(gen: Generation) -> int:

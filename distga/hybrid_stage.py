@@ -16,7 +16,7 @@ import numpy as np
 from .cache import CachedEvaluation
 from .evaluators.serial import Interrupted
 from .ga import Encoding
-from .hybrid import PHASES, EliteArchive, HybridConfig, HybridResult, refine
+from .hybrid import PHASES, EliteArchive, HybridConfig, HybridResult, better, refine
 from .problems import Evaluation
 
 FLUSH_SECONDS = 0.25
@@ -45,6 +45,10 @@ class HybridStage:
     cached : the GA's cached evaluation (grid designs go through its cache)
     scope : the cache scope (designs off the grid are remembered unless ``none``)
     analyse : the evaluator's ``analyse(designs) -> Evaluation``
+    island : the population refined, in an island run (None: the only one)
+
+    The batches are numbered by ``step``; an island run refines its islands one after
+    another, each stage starting at the step where the one before it ended.
     """
 
     def __init__(
@@ -56,6 +60,7 @@ class HybridStage:
         analyse: Callable[[np.ndarray], Evaluation],
         stop_requested: Callable[[], bool],
         say: Callable[[str], None] | None,
+        island: int | None = None,
     ) -> None:
         self.config = config
         self.encoding = encoding
@@ -65,7 +70,8 @@ class HybridStage:
         self.stop_requested = stop_requested
         self.say = say
         self.archive = EliteArchive(config.elites, config.min_distance)
-        self.replay: list[dict] = []
+        self.island = island
+        self.replay: dict[int, dict] = {}  # logged batches by step
         self.step = 0
         self.analysed = 0  # the refinement's analyses so far (replayed ones included)
         self.phase, self.phase_best, self.phase_counts = None, None, [0, 0, 0.0]
@@ -82,17 +88,20 @@ class HybridStage:
 
     def restore(self, rows: dict | None) -> None:
         """The batches a killed run committed, to replay (``RunReader.refinement``)."""
-        if rows is None or not len(rows["step"]):
+        if rows is None:
             return
-        steps = rows["step"]
+        mine = np.flatnonzero(rows["island"] == (self.island or 0))
+        steps = rows["step"][mine]
         cuts = np.flatnonzero(np.diff(steps)) + 1
-        for part in np.split(np.arange(len(steps)), cuts):
-            self.replay.append({k: v[part] for k, v in rows.items() if k != "phases"})
+        for part in np.split(mine, cuts) if len(mine) else []:
+            batch = {k: v[part] for k, v in rows.items() if k != "phases"}
+            self.replay[int(batch["step"][0])] = batch
 
     # -- the refinement -----------------------------------------------------
-    def run(self, writer, base_analyses: int) -> HybridResult:
-        """Refine, committing each batch to ``writer``; ``base_analyses``: the GA's."""
-        self.base, self.ran = base_analyses, True
+    def run(self, writer, base_analyses: int, first_step: int = 0) -> HybridResult:
+        """Refine, committing each batch to ``writer``; ``base_analyses``: the run's
+        before this stage (the GA's, and earlier islands' refinements)."""
+        self.base, self.ran, self.step = base_analyses, True, first_step
         self.writer = writer
         self.pending, self.flushed_at = [], time.monotonic()
         try:
@@ -107,7 +116,6 @@ class HybridStage:
                 "constraints": g,
                 "feasible": bool(np.all(g <= 0)),
             }
-            writer.set_refined(**self.refined)
         writer.set_analyses(self.total)
         return result
 
@@ -118,7 +126,7 @@ class HybridStage:
     def _evaluate(self, designs: np.ndarray, phase: str, levels) -> Evaluation:
         step = self.step
         self.step += 1
-        if step < len(self.replay):
+        if step in self.replay:
             return self._replayed(step, designs, levels)
         if self.stop_requested():
             self.flush()
@@ -202,6 +210,7 @@ class HybridStage:
             "analysed": analysed,
             "phase": np.full(n, PHASES.index(phase), np.uint8),
             "step": np.full(n, step, np.int64),
+            "island": np.full(n, self.island or 0, np.int32),
         }
         self.pending.append(rows)
         if time.monotonic() - self.flushed_at > FLUSH_SECONDS:
@@ -238,10 +247,11 @@ class HybridStage:
         f, feasible = self.phase_best
         new, hits, seconds = self.phase_counts
         where = "on the grid" if phase != "continuous" else "off the grid"
+        island = "" if self.island is None else f"  island {self.island}"
         return (
             f"{phase:>10s} {self.step:4d}  best f {f:10.5g}  "
             f"feasible {'yes' if feasible else 'no '}"
-            f"  new {new:5d}  hits {hits:5d}  {seconds:8.3f} s  ({where})"
+            f"  new {new:5d}  hits {hits:5d}  {seconds:8.3f} s  ({where}){island}"
         )
 
 
@@ -274,3 +284,31 @@ def grid_best_record(result: HybridResult, encoding, fitness_config, island, gen
         "population": island,
         "feasible": feasible,
     }
+
+
+def beats_record(f: float, g: np.ndarray, record: dict | None) -> bool:
+    """Whether a design of objective ``f`` and constraints ``g`` beats a design record
+    (feasibility first, then the objective; a tie keeps the record)."""
+    if record is None:
+        return True
+    return better(f, g, record["objective"], np.asarray(record["constraints"]))
+
+
+def refine_populations(stages, writer, base_analyses, best, encoding, fitness_config, generation):
+    """Run each population's stage in turn, its steps numbered on from the one before;
+    the run's best grid record (``best`` or better), its best refined record (None
+    where none) and its analyses after them. Both records go to ``writer``."""
+    refined, step, total = None, 0, base_analyses
+    for i, stage in enumerate(stages):
+        result = stage.run(writer, total, step)
+        total, step = stage.total, stage.step
+        if result.grid is not None and beats_record(result.grid[2], result.grid[3], best):
+            peaks = stage.peaks_of(result.grid[1])
+            best = grid_best_record(result, encoding, fitness_config, i, generation, peaks)
+            writer.set_best(**best)
+        mine = stage.refined
+        if mine is not None and beats_record(mine["objective"], mine["constraints"], refined):
+            refined = mine
+    if refined is not None:
+        writer.set_refined(**refined)
+    return best, refined, total

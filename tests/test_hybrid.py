@@ -23,7 +23,7 @@ from distga.problems import make_problem
 from distga.runlog import RunReader
 
 JOB = REPO / "jobs" / "hybrid-active.toml"
-FIELDS = ("designs", "objective", "constraints", "peaks", "phase", "step", "feasible")
+FIELDS = ("designs", "objective", "constraints", "peaks", "phase", "step", "feasible", "island")
 
 
 def _bowl(target, limit=None):
@@ -250,3 +250,100 @@ def test_a_killed_hybrid_run_resumes_to_the_same_result_on_two_ranks(tmp_path):
     r = run(["resume", str(out), "--quiet"], n=2, timeout=300)
     assert r.returncode == 0, r.stderr
     _same(_refinement(out), _refinement(ref))
+
+
+# islands-ring (2 islands, a ring) with a short GA and small refinement budgets
+ISLANDS = {
+    "seed": 2,
+    "ga": {"max_generations": 12},
+    "hybrid": {
+        "enabled": True,
+        "elites": 2,
+        "starts": 2,
+        "grid_evaluations": 150,
+        "evaluations": 300,
+        "regrid_steps": 3,
+    },
+}
+
+
+@pytest.fixture(scope="module")
+def island_job(job_file):
+    return str(job_file(ISLANDS, base="islands-ring"))
+
+
+@pytest.fixture(scope="module")
+def island_reference(tmp_path_factory, island_job):
+    out = tmp_path_factory.mktemp("islands") / "ref.h5"
+    assert main(["run", island_job, "--out", str(out), "--quiet"]) == 0
+    return _refinement(out)
+
+
+def _island_runner(job, out, stop=lambda: False):
+    from distga.evaluators.router import LocalRouter
+    from distga.islands import IslandRunner
+
+    ev = SerialEvaluator(make_problem(job.problem_spec()))
+    return IslandRunner(job, LocalRouter(ev, 2), out, quiet=True, stop_requested=stop)
+
+
+@pytest.mark.slow
+def test_each_island_refines_its_own_elites_one_after_the_other(tmp_path, island_job):
+    out = tmp_path / "r.h5"
+    assert main(["run", island_job, "--out", str(out), "--quiet"]) == 0
+    with RunReader(out) as r:
+        rows, refined, best = r.refinement(), r.refined(), r.best()
+        assert int(r.attrs["analyses"]) == r.analyses
+        first = [r.population(i)["genomes"] for i in range(2)]
+    island, step, phase = rows["island"], rows["step"], rows["phase"]
+    assert np.all(np.diff(island) >= 0) and set(island) == {0, 1}  # island 0, then 1
+    assert np.all(np.diff(step) >= 0) and step[island == 1].min() > step[island == 0].max()
+    lower, upper = _bounds()
+    enc = Encoding(lower, upper, 6, False)
+    for i in range(2):  # island i's first sweep: one-variable moves from its own designs
+        history = enc.levels(first[i].reshape(-1, first[i].shape[-1]))
+        sweep = (island == i) & (step == step[island == i].min())
+        L = np.rint((rows["designs"][sweep] - lower) / (upper - lower) * 63).astype(int)
+        d = np.abs(L[:, None, :] - history[None, :, :])
+        moves = ((d > 0).sum(axis=2) == 1) & (d.max(axis=2) <= 3)
+        assert moves.any(axis=1).all()
+        assert 0 < (phase[island == i] == 1).sum() <= 300  # its own continuous budget
+    off = (phase == 1) & rows["feasible"]  # the refined design: the best of both islands'
+    assert refined["objective"] == rows["objective"][off].min()
+    assert refined["feasible"] and best["feasible"]
+
+
+def _bounds():
+    p = make_problem({"problem": "suspension", "variant": "active"})
+    return p.lower, p.upper
+
+
+@pytest.mark.slow
+def test_an_island_refinement_stopped_in_its_second_island_resumes_to_the_same_result(
+    tmp_path, island_job, island_reference
+):
+    job = load_job(island_job)
+    out = tmp_path / "cut.h5"
+    calls = []
+
+    def stop():  # once a generation, then once a refinement batch
+        calls.append(1)
+        return len(calls) > 12 + 70
+
+    r = _island_runner(job, out, stop).run()
+    assert r.status == "interrupted"
+    with RunReader(out) as log:
+        assert log.refined() is None and 1 in log.refinement()["island"]
+    r = _island_runner(load_job(island_job), out).run(resume=True)
+    assert r.status == "max_generations"
+    got = _refinement(out)
+    _same(got, island_reference)
+    assert got[3] == island_reference[3]
+
+
+@pytest.mark.mpi
+def test_an_island_refinement_is_the_same_on_three_ranks(tmp_path, island_job, island_reference):
+    out = tmp_path / "n3.h5"
+    r = run(["run", island_job, "--out", str(out), "--quiet"], n=3, timeout=300)
+    assert r.returncode == 0, r.stderr
+    _same(_refinement(out), island_reference)

@@ -22,6 +22,7 @@ from a further stream of the same seed.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -42,12 +43,16 @@ from ..driver import (
     prefill,
     record_population,
     restore_population,
+    restore_stage,
     summary_lines,
     versions,
     warm_up,
     with_writer,
 )
+from ..evaluators.serial import Interrupted
 from ..ga import Encoding, Generation, assess, breed
+from ..hybrid import PHASES
+from ..hybrid_stage import HybridStage, refine_populations
 from ..problems import make_problem
 from ..runlog import UNFINISHED, RunReader, WriterProcess, repair
 from .migration import migrate, topology_edges
@@ -119,6 +124,29 @@ class IslandRunner:
             self.caches = [FitnessCache(scope, p.n_constraints, p.n_peaks) for _ in range(self.k)]
         self.cached = [CachedEvaluation(c, None) for c in self.caches]
         self.best = None
+        self.stages: list[HybridStage] = []  # each island's refinement, after the GA
+        if job.section("hybrid")["enabled"]:
+            say = None if quiet else print_fn
+            self.stages = [
+                HybridStage(
+                    job.hybrid_config(),
+                    self.encoding,
+                    self.cached[i],
+                    scope,
+                    functools.partial(self._analyse, i),
+                    stop_requested,
+                    say,
+                    island=i,
+                )
+                for i in range(self.k)
+            ]
+        self.refined = None
+        self.refined_analyses = None  # the run's analyses once the refinement ran
+
+    def _analyse(self, island: int, designs: np.ndarray):
+        """Island ``island``'s analysis of ``designs`` on its group of ranks."""
+        self.router.submit(island, designs)
+        return self.router.collect()[island]
 
     def _evaluate_all(self, genomes: list[np.ndarray]) -> list:
         """Every island's evaluation of this generation.
@@ -165,20 +193,34 @@ class IslandRunner:
             n_peaks=p.n_peaks,
             n_ranks=self.router.n_ranks,
             overwrite=self.overwrite,
+            refinement_phases=PHASES if self.stages else (),
         )
 
     def _record(self, writer, i, gen: Generation, rng, seconds):
         self.best = record_population(writer, i, gen, self.cached[i], seconds, rng, self.best)
+        if self.stages:
+            self.stages[i].add_generation(gen.genomes, gen.evaluation)
 
     def _restore(self, reader, rngs, mig_rng) -> tuple[list[Generation], list]:
         """Islands, caches, streams, stop flags and best design after the last logged generation."""
         g = reader.generations
-        gens = [
-            restore_population(
-                reader, i, self.cached[i], self.encoding, self.config, self.fitness_config, rngs[i]
+        gens = []
+        for i in range(self.k):
+            data = reader.resume_rows(i)
+            gens.append(
+                restore_population(
+                    reader,
+                    i,
+                    self.cached[i],
+                    self.encoding,
+                    self.config,
+                    self.fitness_config,
+                    rngs[i],
+                    data,
+                )
             )
-            for i in range(self.k)
-        ]
+            if self.stages:
+                restore_stage(self.stages[i], reader, data)
         mig_rng.bit_generator.state = reader.migration_rng_state(g)
         done = [tuple(d) if d else None for d in json.loads(reader.attrs["island_stops"])]
         self.best = {k: v for k, v in reader.best().items()}
@@ -193,7 +235,7 @@ class IslandRunner:
         return met or g >= self.config.max_generations
 
     def _result(self, status: str, reason: str, g: int, seconds: float) -> RunResult:
-        analyses = sum(c.total_new for c in self.cached)
+        analyses = self.refined_analyses or sum(c.total_new for c in self.cached)
         return RunResult(
             status, reason, g, self.best or {}, analyses, seconds, self.out, self.problem.names
         )
@@ -223,7 +265,7 @@ class IslandRunner:
                 "island_ranks": json.dumps(r.island_ranks),
             }
             writer.reopen(self.out, attrs, r.n_ranks)
-            if self._stopping(done, g):  # it had finished but was not marked so
+            if self._stopping(done, g) and not self.stages:  # finished, not marked so
                 reason = run_stop_reason(done, self.isl["stop"])
                 writer.set_status(_status_of(reason), reason)
                 writer.close()
@@ -241,70 +283,21 @@ class IslandRunner:
                     f"{self.router.n_ranks} rank(s) {self.router.island_ranks}; "
                     f"writing {self.out}"
                 )
-            while True:
-                t0 = time.perf_counter()
+            stopping = gens is not None and self._stopping(done, g)
+            while not stopping:
                 g += 1
-                if gens is None:
-                    genomes = [self.encoding.random(r, self.config.population) for r in rngs]
-                else:
-                    genomes = [
-                        breed(x.genomes, x.fitness, r, self.config) for x, r in zip(gens, rngs)
-                    ]
-                evs = self._evaluate_all(genomes)
-                gens = [
-                    assess(g, gm, self.encoding, ev, self.config, self.fitness_config)
-                    for gm, ev in zip(genomes, evs)
-                ]
-                for i, x in enumerate(gens):
-                    if done[i] is None and x.stop_reason is not None:
-                        done[i] = (g, x.stop_reason)
-                stopping = self._stopping(done, g)
-                records = []
-                if not stopping and g % self.isl["migration_interval"] == 0:
-                    edges = topology_edges(
-                        self.isl["topology"], self.k, self.job.seed, g, self.isl["edges"]
-                    )
-                    gens, records = migrate(
-                        gens,
-                        edges,
-                        self.isl["migrants"],
-                        self.isl["emigrants"],
-                        self.isl["replacement"],
-                        mig_rng,
-                        self.encoding,
-                        self.config,
-                        self.fitness_config,
-                    )
-                if records:  # migrants are known designs: every island's table keeps them
-                    for c, x in zip(self.cached, gens):
-                        c.cache.add_generation(x.genomes, x.evaluation)
-                seconds = time.perf_counter() - t0
-                for i, x in enumerate(gens):
-                    self._record(writer, i, x, rngs[i], seconds)
-                writer.append_migration_rng(g - 1, _rng_json(mig_rng))
-                writer.append_migrations([(g, s, t, obj, gm) for s, t, gm, obj in records])
-                writer.append_timing(g - 1, self.router.take_timing(), 0.0)
-                writer.set_attr("island_stops", json.dumps(done))
-                writer.commit(g, last=stopping)
-                if not self.quiet:
-                    b = max(range(self.k), key=lambda i: gens[i].fitness[gens[i].best_index])
-                    self.print(
-                        _progress_line(
-                            gens[b],
-                            sum(c.last_new for c in self.cached),
-                            sum(c.last_hits for c in self.cached),
-                            seconds,
-                        )
-                        + f"  island {b}"
-                        + (f"  migrants {len(records)}" if records else "")
-                    )
-                if stopping:
-                    reason = run_stop_reason(done, self.isl["stop"])
-                    status = _status_of(reason)
+                gens, stopping = self._generation(writer, g, gens, done, rngs, mig_rng)
+                if not stopping and self.stop_requested():
                     break
-                if self.stop_requested():
-                    status, reason = "interrupted", "signal"
-                    break
+            if stopping:
+                if self.stages:
+                    self._refine(writer, g)
+                reason = run_stop_reason(done, self.isl["stop"])
+                status = _status_of(reason)
+            else:
+                status, reason = "interrupted", "signal"
+        except Interrupted:
+            status, reason = "interrupted", "signal (generation in flight dropped)"
         except BaseException as exc:
             status, reason = "failed", failure_reason(exc)
             raise
@@ -324,6 +317,77 @@ class IslandRunner:
                 g,
                 result.analyses,
                 result.seconds,
+                self.refined,
             ):
                 self.print(line)
         return result
+
+    def _generation(self, writer, g: int, gens, done: list, rngs, mig_rng):
+        """Generation ``g`` of every island: bred (or drawn, the first), analysed,
+        assessed, migrated, recorded and committed; the islands, and whether the run
+        stops after it."""
+        t0 = time.perf_counter()
+        if gens is None:
+            genomes = [self.encoding.random(r, self.config.population) for r in rngs]
+        else:
+            genomes = [breed(x.genomes, x.fitness, r, self.config) for x, r in zip(gens, rngs)]
+        evs = self._evaluate_all(genomes)
+        gens = [
+            assess(g, gm, self.encoding, ev, self.config, self.fitness_config)
+            for gm, ev in zip(genomes, evs)
+        ]
+        for i, x in enumerate(gens):
+            if done[i] is None and x.stop_reason is not None:
+                done[i] = (g, x.stop_reason)
+        stopping = self._stopping(done, g)
+        records = []
+        if not stopping and g % self.isl["migration_interval"] == 0:
+            isl = self.isl
+            edges = topology_edges(isl["topology"], self.k, self.job.seed, g, isl["edges"])
+            gens, records = migrate(
+                gens,
+                edges,
+                self.isl["migrants"],
+                self.isl["emigrants"],
+                self.isl["replacement"],
+                mig_rng,
+                self.encoding,
+                self.config,
+                self.fitness_config,
+            )
+        if records:  # migrants are known designs: every island's table keeps them
+            for c, x in zip(self.cached, gens):
+                c.cache.add_generation(x.genomes, x.evaluation)
+        seconds = time.perf_counter() - t0
+        for i, x in enumerate(gens):
+            self._record(writer, i, x, rngs[i], seconds)
+        writer.append_migration_rng(g - 1, _rng_json(mig_rng))
+        writer.append_migrations([(g, s, t, obj, gm) for s, t, gm, obj in records])
+        writer.append_timing(g - 1, self.router.take_timing(), 0.0)
+        writer.set_attr("island_stops", json.dumps(done))
+        writer.commit(g, last=stopping and not self.stages)
+        if not self.quiet:
+            b = max(range(self.k), key=lambda i: gens[i].fitness[gens[i].best_index])
+            self.print(
+                _progress_line(
+                    gens[b],
+                    sum(c.last_new for c in self.cached),
+                    sum(c.last_hits for c in self.cached),
+                    seconds,
+                )
+                + f"  island {b}"
+                + (f"  migrants {len(records)}" if records else "")
+            )
+        return gens, stopping
+
+    def _refine(self, writer, g: int) -> None:
+        """Each island's refinement in turn, after the GA's last generation ``g``."""
+        self.best, self.refined, self.refined_analyses = refine_populations(
+            self.stages,
+            writer,
+            sum(c.total_new for c in self.cached),
+            self.best,
+            self.encoding,
+            self.fitness_config,
+            g,
+        )

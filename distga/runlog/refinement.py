@@ -6,7 +6,8 @@ Layout::
     /refinement/   designs (R, n_var), objective (R,), constraints (R, m), peaks (R, p),
                    diverged, feasible, analysed (R,) bool (False: a cache hit),
                    phase (R,) uint8 (index into the attribute ``phases``),
-                   step (R,) int64 (the batch: rows of one step were asked for together)
+                   step (R,) int64 (the batch: rows of one step were asked for together),
+                   island (R,) int32 (the population whose elites the batch refines)
     /refined/      design (n_var), objective, constraints (m), feasible: the best design
                    off the grid (NaN until the refinement ends)
     / attrs        refinement_rows (the commit marker: readers trust that many rows),
@@ -35,6 +36,7 @@ COLUMNS = {
     "analysed": ("", np.bool_),
     "phase": ("", np.uint8),
     "step": ("", np.int64),
+    "island": ("", np.int32),
 }
 
 
@@ -75,6 +77,8 @@ def append(f: h5py.File, rows: dict, analyses: int) -> int:
     start = int(f.attrs[MARKER])
     n = len(rows["objective"])
     for name in COLUMNS:
+        if name not in g:  # a log of an earlier version (no island column)
+            continue
         ds = g[name]
         ds.resize(start + n, axis=0)
         ds[start : start + n] = np.asarray(rows[name], dtype=ds.dtype)
@@ -117,6 +121,7 @@ def read(f: h5py.File) -> dict[str, np.ndarray] | None:
     n = int(f.attrs[MARKER])
     g = f[GROUP]
     out = {name: g[name][:n] for name in COLUMNS if name in g}
+    out.setdefault("island", np.zeros(n, np.int32))  # one population before the column
     out["phases"] = tuple(str(g.attrs["phases"]).split(","))
     return out
 
