@@ -159,6 +159,8 @@ class Runner:
                 self._analyse,
                 stop_requested,
                 None if quiet else print_fn,
+                ga_config=self.config,
+                fitness_config=self.fitness_config,
             )
         self.refined = None
 
@@ -267,8 +269,18 @@ class Runner:
                     f"rank(s); writing {self.out}"
                 )
             self.evaluator.take_timing()
+            improve = None
+            if self.stage is not None and self.stage.memetic:
+                self.stage.attach(writer)
+                improve = self.stage.improve
             stream = evolve(
-                self.config, self.encoding, self.cached, rng, self.fitness_config, last=last
+                self.config,
+                self.encoding,
+                self.cached,
+                rng,
+                self.fitness_config,
+                last=last,
+                improve=improve,
             )
             t0 = time.perf_counter()
             for gen in stream:
@@ -462,7 +474,7 @@ def restore_stage(stage: HybridStage, reader: RunReader, data: dict) -> None:
     generation (``data``: the population's ``resume_rows``), as the run fed it, and
     the refinement batches the log holds, to replay."""
     stage.add_generation(_flat(data["genomes"]), _evaluations(data, slice(None)))
-    stage.restore(reader.refinement())
+    stage.restore(reader.refinement(), data)
 
 
 def _flat(a: np.ndarray) -> np.ndarray:

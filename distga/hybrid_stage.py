@@ -17,6 +17,8 @@ from .cache import CachedEvaluation
 from .evaluators.serial import Interrupted
 from .ga import Encoding
 from .hybrid import PHASES, EliteArchive, HybridConfig, HybridResult, better, refine
+from .hybrid.memetic import MemeticSchedule, improve
+from .hybrid.plan import nearest_levels
 from .problems import Evaluation
 
 FLUSH_SECONDS = 0.25
@@ -46,6 +48,7 @@ class HybridStage:
     scope : the cache scope (designs off the grid are remembered unless ``none``)
     analyse : the evaluator's ``analyse(designs) -> Evaluation``
     island : the population refined, in an island run (None: the only one)
+    ga_config, fitness_config : the GA's, for memetic steps (``improve``)
 
     The batches are numbered by ``step``; an island run refines its islands one after
     another, each stage starting at the step where the one before it ended.
@@ -61,6 +64,8 @@ class HybridStage:
         stop_requested: Callable[[], bool],
         say: Callable[[str], None] | None,
         island: int | None = None,
+        ga_config=None,
+        fitness_config=None,
     ) -> None:
         self.config = config
         self.encoding = encoding
@@ -71,11 +76,16 @@ class HybridStage:
         self.say = say
         self.archive = EliteArchive(config.elites, config.min_distance)
         self.island = island
+        self.ga_config, self.fitness_config = ga_config, fitness_config  # memetic steps
         self.replay: dict[int, dict] = {}  # logged batches by step
         self.step = 0
         self.analysed = 0  # the refinement's analyses so far (replayed ones included)
         self.phase, self.phase_best, self.phase_counts = None, None, [0, 0, 0.0]
-        self.peaks: dict[bytes, np.ndarray] = {}
+        self.seen: dict[bytes, tuple] = {}  # every design's row, by its bytes
+        self.schedule = MemeticSchedule(config.memetic_every, config.memetic_stagnation)
+        self.generation = 0  # the GA's generation the batches follow
+        self.pending: list[dict] = []
+        self.flushed_at = time.monotonic()
         self.ran = False
         self.refined: dict | None = None  # the refined design's record, once it ran
         self.base = 0
@@ -86,24 +96,78 @@ class HybridStage:
             self.encoding.levels(genomes), evaluation.objective, evaluation.constraints
         )
 
-    def restore(self, rows: dict | None) -> None:
-        """The batches a killed run committed, to replay (``RunReader.refinement``)."""
+    @property
+    def memetic(self) -> bool:
+        """Whether memetic steps run during the GA."""
+        return self.config.memetic_every > 0 or self.config.memetic_stagnation > 0
+
+    def restore(self, rows: dict | None, data: dict | None = None) -> None:
+        """A killed run's state after the logged generations ``data`` (the population's
+        ``resume_rows``): the memetic steps before the last one done (their designs in
+        the caches), every later batch to replay (``RunReader.refinement``)."""
+        generations = 0 if data is None else len(data["objective"])
+        for i in range(generations - 1):  # the schedule as the run left it
+            self.schedule.due(i + 1, data["objective"][i], data["constraints"][i])
         if rows is None:
             return
         mine = np.flatnonzero(rows["island"] == (self.island or 0))
+        done = mine[
+            (rows["phase"][mine] == PHASES.index("memetic"))
+            & (rows["generation"][mine] < generations)
+        ]
+        if len(done):
+            self._restore_done({k: v[done] for k, v in rows.items() if k != "phases"})
+        mine = np.setdiff1d(mine, done)
         steps = rows["step"][mine]
         cuts = np.flatnonzero(np.diff(steps)) + 1
         for part in np.split(mine, cuts) if len(mine) else []:
             batch = {k: v[part] for k, v in rows.items() if k != "phases"}
             self.replay[int(batch["step"][0])] = batch
 
-    # -- the refinement -----------------------------------------------------
-    def run(self, writer, base_analyses: int, first_step: int = 0) -> HybridResult:
-        """Refine, committing each batch to ``writer``; ``base_analyses``: the run's
-        before this stage (the GA's, and earlier islands' refinements)."""
-        self.base, self.ran, self.step = base_analyses, True, first_step
+    def _restore_done(self, rows: dict) -> None:
+        """Memetic steps the resumed run does not repeat: their analyses counted, their
+        designs in the GA's cache as the run left them."""
+        self.step = int(rows["step"].max()) + 1
+        self.cached.total_new += int(rows["analysed"].sum())
+        e = Evaluation(rows["objective"], rows["constraints"], rows["peaks"], rows["diverged"])
+        self._remember(rows["designs"], e)
+        L = nearest_levels(self.encoding, rows["designs"])
+        self.archive.add(L, e.objective, e.constraints)
+        if self.cached.cache.scope == "run":
+            self.cached.cache.add_generation(self.encoding.genomes(L), e)
+
+    # -- the memetic step -----------------------------------------------------
+    def attach(self, writer) -> None:
+        """The run log the memetic steps commit to."""
         self.writer = writer
-        self.pending, self.flushed_at = [], time.monotonic()
+
+    def improve(self, gen):
+        """``gen`` after a memetic step, where one is due (``distga.hybrid.memetic``)."""
+        e = gen.evaluation
+        if not self.schedule.due(gen.generation, e.objective, e.constraints):
+            return gen
+        self.generation = gen.generation
+        try:
+            return improve(
+                gen,
+                self.encoding,
+                self.config,
+                self.ga_config,
+                self.fitness_config,
+                lambda L: self._evaluate(self.encoding.values(L), "memetic", L),
+                self.rows_of,
+            )
+        finally:
+            self.flush()
+
+    # -- the refinement -----------------------------------------------------
+    def run(self, writer, base_analyses: int, first_step: int = 0, generation: int = 0):
+        """Refine, committing each batch to ``writer``; ``base_analyses``: the run's
+        before this stage (the GA's, and earlier islands' refinements); ``generation``:
+        the GA's last. Returns the ``HybridResult``."""
+        self.base, self.ran = base_analyses, True
+        self.step, self.generation = max(first_step, self.step), generation
+        self.writer = writer
         try:
             result = refine(self.archive.elites(), self.encoding, self.config, self._evaluate)
         finally:
@@ -126,6 +190,12 @@ class HybridStage:
     def _evaluate(self, designs: np.ndarray, phase: str, levels) -> Evaluation:
         step = self.step
         self.step += 1
+        e = self._batch(step, designs, phase, levels)
+        if phase == "memetic":  # its designs are the GA's too: candidates for the elites
+            self.archive.add(levels, e.objective, e.constraints)
+        return e
+
+    def _batch(self, step: int, designs: np.ndarray, phase: str, levels) -> Evaluation:
         if step in self.replay:
             return self._replayed(step, designs, levels)
         if self.stop_requested():
@@ -133,8 +203,9 @@ class HybridStage:
             raise Interrupted
         t0 = time.perf_counter()
         e, analysed = self._analysed(designs, levels)
-        self.analysed += int(analysed.sum())
-        self._remember_peaks(designs, e)
+        if phase != "memetic":  # the memetic step's analyses count with the GA's
+            self.analysed += int(analysed.sum())
+        self._remember(designs, e)
         self._queue(step, phase, designs, e, analysed)
         self._track(phase, e, analysed, time.perf_counter() - t0, len(designs) > 1)
         return e
@@ -188,12 +259,16 @@ class HybridStage:
                 self.designs.rows.update(fresh)
         return _evaluation([fresh.get(k) or self.designs.rows[k] for k in keys]), analysed
 
-    def _remember_peaks(self, designs, e: Evaluation) -> None:
-        for x, p in zip(designs, e.peaks):
-            self.peaks[x.tobytes()] = p
+    def _remember(self, designs, e: Evaluation) -> None:
+        for x, row in zip(designs, zip(e.objective, e.constraints, e.peaks, e.diverged)):
+            self.seen[x.tobytes()] = row
 
     def peaks_of(self, design: np.ndarray) -> np.ndarray:
-        return self.peaks[np.ascontiguousarray(design, np.float64).tobytes()]
+        return self.seen[np.ascontiguousarray(design, np.float64).tobytes()][2]
+
+    def rows_of(self, designs: np.ndarray) -> Evaluation:
+        """The evaluation of designs this stage asked for."""
+        return _evaluation([self.seen[np.ascontiguousarray(x).tobytes()] for x in designs])
 
     def _queue(self, step, phase, designs, e: Evaluation, analysed) -> None:
         """Queue a batch's rows for the log; they are committed together every
@@ -211,6 +286,7 @@ class HybridStage:
             "phase": np.full(n, PHASES.index(phase), np.uint8),
             "step": np.full(n, step, np.int64),
             "island": np.full(n, self.island or 0, np.int32),
+            "generation": np.full(n, self.generation, np.int32),
         }
         self.pending.append(rows)
         if time.monotonic() - self.flushed_at > FLUSH_SECONDS:
@@ -231,9 +307,12 @@ class HybridStage:
                 f"the run log's refinement step {step} holds other designs than this "
                 "version asks for; it cannot be resumed by this version"
             )
-        self.analysed += int(r["analysed"].sum())
+        if PHASES[int(r["phase"][0])] == "memetic":  # counted as the live run did
+            self.cached.total_new += int(r["analysed"].sum())
+        else:
+            self.analysed += int(r["analysed"].sum())
         e = Evaluation(r["objective"], r["constraints"], r["peaks"], r["diverged"])
-        self._remember_peaks(designs, e)
+        self._remember(designs, e)
         # the caches as the uninterrupted run left them: grid designs in the GA's, by
         # genome; the others by their bytes
         if levels is not None:
@@ -300,7 +379,7 @@ def refine_populations(stages, writer, base_analyses, best, encoding, fitness_co
     where none) and its analyses after them. Both records go to ``writer``."""
     refined, step, total = None, 0, base_analyses
     for i, stage in enumerate(stages):
-        result = stage.run(writer, total, step)
+        result = stage.run(writer, total, step, generation)
         total, step = stage.total, stage.step
         if result.grid is not None and beats_record(result.grid[2], result.grid[3], best):
             peaks = stage.peaks_of(result.grid[1])

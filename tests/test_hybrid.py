@@ -24,6 +24,7 @@ from distga.runlog import RunReader
 
 JOB = REPO / "jobs" / "hybrid-active.toml"
 FIELDS = ("designs", "objective", "constraints", "peaks", "phase", "step", "feasible", "island")
+FIELDS += ("generation",)
 
 
 def _bowl(target, limit=None):
@@ -347,3 +348,167 @@ def test_an_island_refinement_is_the_same_on_three_ranks(tmp_path, island_job, i
     r = run(["run", island_job, "--out", str(out), "--quiet"], n=3, timeout=300)
     assert r.returncode == 0, r.stderr
     _same(_refinement(out), island_reference)
+
+
+def test_the_memetic_schedule_runs_every_n_and_after_a_stagnation():
+    from distga.hybrid.memetic import MemeticSchedule
+
+    def due(schedule, g, best, infeasible=0.0):  # one feasible design, one not
+        f, c = np.array([best, best - 1]), np.array([[0.0], [1.0]])
+        return schedule.due(g, f, c)
+
+    every = MemeticSchedule(4, 0)
+    assert [g for g in range(1, 13) if due(every, g, 10.0 - g)] == [4, 8, 12]
+    stuck = MemeticSchedule(0, 3)  # best 5, 4, then flat: due 3 flat generations later
+    bests = [5, 4, 4, 4, 4, 4, 4, 4, 1, 1]
+    assert [g for g, f in enumerate(bests, 1) if due(stuck, g, float(f))] == [5, 8]
+
+
+def _memetic_generation(reentry):
+    """A generation of a 2-variable bowl (min at levels (40, 20); feasible where L0 <= 50)
+    and the memetic step's improvement of it."""
+    from distga.ga import GAConfig, assess
+    from distga.ga.fitness import FitnessConfig
+    from distga.hybrid.memetic import improve
+    from distga.problems import Evaluation
+
+    enc = Encoding(np.zeros(2), np.full(2, 63.0), 6, False)
+
+    def evaluation(L):
+        L = np.asarray(L, float)
+        f = (L[:, 0] - 40) ** 2 + (L[:, 1] - 20) ** 2 + 1.0
+        g = (L[:, 0] - 50)[:, None]
+        return Evaluation(f, g, f[:, None], np.zeros(len(L), bool))
+
+    start = np.array([[30, 30], [60, 60], [0, 63], [10, 5], [45, 25], [63, 0]])
+    ga, fc = GAConfig(population=6), FitnessConfig()
+    gen = assess(4, enc.genomes(start), enc, evaluation(start), ga, fc)
+    cfg = HybridConfig(
+        enabled=True, memetic_elites=2, min_distance=8, memetic_steps=20,
+        memetic_evaluations=400, reentry=reentry,
+    )  # fmt: skip
+    seen = {}
+
+    def ev(L):
+        e = evaluation(L)
+        for x, row in zip(enc.values(L), zip(e.objective, e.constraints, e.peaks, e.diverged)):
+            seen[x.tobytes()] = row
+        return e
+
+    def rows_of(X):
+        rows = [seen[x.tobytes()] for x in X]
+        return Evaluation(*(np.array([r[k] for r in rows]) for k in range(4)))
+
+    return gen, improve(gen, enc, cfg, ga, fc, ev, rows_of), enc
+
+
+def test_a_lamarckian_step_puts_the_improved_designs_in_place_of_the_worst():
+    gen, out, enc = _memetic_generation("lamarckian")
+    before, after = enc.levels(gen.genomes), enc.levels(out.genomes)
+    # the starts (45, 25) and (30, 30) descend to the bowl's bottom region
+    assert [40, 20] in after.tolist() and [45, 25] in after.tolist()
+    replaced = np.flatnonzero((before != after).any(axis=1))
+    worst = np.argsort(gen.fitness, kind="stable")[: len(replaced)]
+    assert sorted(replaced) == sorted(worst)  # the worst ones, and only they
+    L = after[replaced]  # their evaluations are the improved designs' own
+    assert np.array_equal(out.evaluation.objective[replaced], ((L - [40, 20]) ** 2).sum(1) + 1.0)
+    assert out.fitness.max() > gen.fitness.max() and out.stop_reason is None
+
+
+def test_a_baldwinian_step_keeps_the_genomes_and_lends_the_starts_their_fitness():
+    gen, out, enc = _memetic_generation("baldwinian")
+    assert np.array_equal(out.genomes, gen.genomes)
+    changed = np.flatnonzero(out.fitness != gen.fitness)
+    assert {tuple(L) for L in enc.levels(gen.genomes)[changed]} <= {(45, 25), (30, 30)}
+    assert len(changed) >= 1 and np.all(out.fitness[changed] > gen.fitness[changed])
+
+
+# a short GA with a memetic step of two sweeps every 4 generations, a small refinement
+MEMETIC = ["ga.max_generations=12", "hybrid.memetic_every=4", "hybrid.memetic_evaluations=200"]
+MEMETIC += ["hybrid.grid_evaluations=150", "hybrid.evaluations=300", "hybrid.starts=2"]
+HISTORY = ("genomes", "fitness", "objective", "new_analyses", "cache_hits")
+
+
+def _memetic_run(out, reentry, *more, stop=lambda: False, resume=False):
+    job = load_job(JOB, [*MEMETIC, f'hybrid.reentry="{reentry}"', *more], seed=3)
+    ev = SerialEvaluator(make_problem(job.problem_spec()))
+    return Runner(job, ev, out, quiet=True, stop_requested=stop).run(resume=resume)
+
+
+def _history(path):
+    with RunReader(path) as r:
+        d = r.population()
+        return {k: d[k] for k in HISTORY}, _refinement(path)
+
+
+def _same_run(a, b):
+    for k in HISTORY:
+        assert np.array_equal(a[0][k], b[0][k]), k
+    _same(a[1], b[1])
+    assert a[1][3] == b[1][3]  # the same analyses
+
+
+@pytest.fixture(scope="module", params=["lamarckian", "baldwinian"])
+def memetic(request, tmp_path_factory):
+    out = tmp_path_factory.mktemp("memetic") / f"{request.param}.h5"
+    assert _memetic_run(out, request.param).status == "max_generations"
+    return request.param, _history(out)
+
+
+@pytest.mark.slow
+def test_memetic_steps_run_on_schedule_and_change_the_ga(memetic, tmp_path):
+    reentry, (history, refinement) = memetic
+    rows = refinement[0]
+    plain = tmp_path / "plain.h5"
+    _memetic_run(plain, reentry, "hybrid.memetic_every=0")
+    with RunReader(plain) as r:
+        base = r.population()["genomes"]
+        assert 3 not in r.refinement()["phase"]  # no memetic rows without the key
+    after = np.unique(rows["generation"][rows["phase"] == 3])
+    assert set(after) == {4, 8}  # every 4 generations, not after the last (12)
+    assert np.array_equal(history["genomes"][:4], base[:4])  # the same GA up to the first step
+    assert not np.array_equal(history["genomes"][4], base[4])  # then bred from its result
+
+
+@pytest.mark.slow
+# calls of stop (one a generation, one a memetic or refinement batch): at the first
+# step's first batch, between its two batches, after it, and in the refinement
+@pytest.mark.parametrize("cut", [5, 6, 7, 21])
+def test_a_run_stopped_in_or_after_a_memetic_step_resumes_to_the_same_run(memetic, tmp_path, cut):
+    reentry, reference = memetic
+    out, calls = tmp_path / "cut.h5", []
+
+    def stop():  # once a generation, once a memetic or refinement batch
+        calls.append(1)
+        return len(calls) >= cut
+
+    assert _memetic_run(out, reentry, stop=stop).status == "interrupted"
+    with RunReader(out) as r:
+        rows = r.refinement()
+        cut_mid_step = r.generations == 4 and set(rows["step"][rows["phase"] == 3]) == {0}
+    assert cut_mid_step == (cut == 6)
+    assert _memetic_run(out, reentry, resume=True).status == "max_generations"
+    _same_run(_history(out), reference)
+
+
+@pytest.mark.slow
+def test_memetic_steps_with_the_cache_off_give_the_same_run(memetic, tmp_path):
+    reentry, reference = memetic
+    out = tmp_path / "off.h5"
+    _memetic_run(out, reentry, 'cache.scope="none"')
+    got = _history(out)
+    for k in ("genomes", "fitness", "objective"):
+        assert np.array_equal(got[0][k], reference[0][k]), k
+    _same(got[1], reference[1])
+    assert got[1][3] > reference[1][3]
+
+
+@pytest.mark.mpi
+def test_memetic_steps_are_the_same_on_two_ranks(memetic, tmp_path):
+    reentry, reference = memetic
+    out = tmp_path / "n2.h5"
+    sets = [a for k in [*MEMETIC, f'hybrid.reentry="{reentry}"'] for a in ("--set", k)]
+    args = ["run", str(JOB), "--out", str(out), "--seed", "3", "--quiet", *sets]
+    r = run(args, n=2, timeout=300)
+    assert r.returncode == 0, r.stderr
+    _same_run(_history(out), reference)

@@ -238,12 +238,15 @@ def evolve(
     rng: np.random.Generator,
     fitness_config: FitnessConfig = DEFAULT_FITNESS,
     last: Generation | None = None,
+    improve: Callable[[Generation], Generation] | None = None,
 ) -> Iterator[Generation]:
     """Yield evaluated generations until a stop rule fires (module docstring).
 
     ``evaluate(genomes, designs)`` returns the ``Evaluation`` of every row.
     ``last`` resumes after a recorded generation; ``rng`` must then be in the
-    state it had right after that generation was yielded.
+    state it had right after that generation was yielded. ``improve(generation)``,
+    where given, is the population bred from, for each yielded generation that does
+    not stop the run (a memetic step).
     """
     if last is None:
         genomes = encoding.random(rng, config.population)
@@ -257,6 +260,8 @@ def evolve(
         )
         yield last
     while last.stop_reason is None:
+        if improve is not None:
+            last = improve(last)
         genomes = breed(last.genomes, last.fitness, rng, config)
         designs = encoding.decode(genomes)
         last = assess(

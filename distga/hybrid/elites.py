@@ -65,8 +65,7 @@ class EliteArchive:
         f = np.concatenate([p[1] for p in self.parts])
         g = np.vstack([p[2] for p in self.parts])
         _, first = np.unique(L, axis=0, return_index=True)
-        keep = np.sort(first)
-        keep = keep[rank(f[keep], g[keep])]
+        keep = first[rank(f[first], g[first])]  # equals in the levels' order: any order of adding
         return L[keep], f[keep], g[keep]
 
     def elites(self) -> list[tuple[np.ndarray, float, np.ndarray]]:

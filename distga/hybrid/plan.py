@@ -27,7 +27,7 @@ from .continuous import slsqp_refine
 from .elites import better, rank
 from .grid import grid_search
 
-PHASES = ("grid", "continuous", "regrid")
+PHASES = ("grid", "continuous", "regrid", "memetic")  # memetic: during the GA
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,8 @@ class HybridConfig:
 
     ``evaluations`` caps the designs the refinement asks for (cache hits included, so
     that the run is the same with the cache on or off); a phase stops at its next batch
-    once they are spent.
+    once they are spent. The ``memetic_*`` keys and ``reentry`` set the memetic steps
+    during the GA (``distga.hybrid.memetic``).
     """
 
     enabled: bool = False
@@ -54,6 +55,14 @@ class HybridConfig:
     evaluations: int = 2000
     regrid: bool = True
     regrid_steps: int = 10
+    memetic_every: int = 0
+    memetic_stagnation: int = 0
+    memetic_elites: int = 2
+    memetic_steps: int = 3
+    memetic_evaluations: int = 100
+    reentry: str = "lamarckian"
+
+    REENTRIES: ClassVar[tuple[str, ...]] = ("lamarckian", "baldwinian")
 
     ALLOWED: ClassVar[dict[str, str]] = {
         "enabled": "true or false: refine the GA's best designs after it",
@@ -71,12 +80,21 @@ class HybridConfig:
         "evaluations": "an integer >= 0: designs the grid and continuous phases ask for in all",
         "regrid": "true or false: search the grid again near the refined designs",
         "regrid_steps": "an integer >= 0: sweeps of that search at most",
+        "memetic_every": "an integer >= 0: a memetic step every that many generations (0: none)",
+        "memetic_stagnation": "an integer >= 0: a memetic step after that many generations "
+        "without a better design (0: none)",
+        "memetic_elites": "an integer >= 1: distinct elites of a generation a memetic step "
+        "starts from",
+        "memetic_steps": "an integer >= 0: grid sweeps of a memetic step at most",
+        "memetic_evaluations": "an integer >= 0: designs a memetic step may ask for",
+        "reentry": "lamarckian or baldwinian: improved designs replace the worst ones, or "
+        "lend their fitness to their starts",
     }
 
     @classmethod
     def kinds(cls) -> dict[str, type]:
         """Each setting's type (bool, int or float), from the fields' annotations."""
-        types = {"bool": bool, "int": int, "float": float}
+        types = {"bool": bool, "int": int, "float": float, "str": str}
         return {f.name: types[str(f.type)] for f in dataclasses.fields(cls)}
 
     def __post_init__(self) -> None:
@@ -91,9 +109,11 @@ class HybridConfig:
             if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
                 bad(f.name, self.ALLOWED[f.name], v)
             if kind is int and v < (
-                1 if f.name in ("elites", "grid_radius", "max_iterations") else 0
+                1 if f.name in ("elites", "grid_radius", "max_iterations", "memetic_elites") else 0
             ):
                 bad(f.name, self.ALLOWED[f.name], v)
+        if self.reentry not in self.REENTRIES:
+            bad("reentry", self.ALLOWED["reentry"], self.reentry)
         if not (math.isfinite(self.fd_step) and 0 < self.fd_step < 0.5):
             bad("fd_step", self.ALLOWED["fd_step"], self.fd_step)
 

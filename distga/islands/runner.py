@@ -137,6 +137,8 @@ class IslandRunner:
                     stop_requested,
                     say,
                     island=i,
+                    ga_config=self.config,
+                    fitness_config=self.fitness_config,
                 )
                 for i in range(self.k)
             ]
@@ -284,6 +286,8 @@ class IslandRunner:
                     f"writing {self.out}"
                 )
             stopping = gens is not None and self._stopping(done, g)
+            for stage in self.stages:
+                stage.attach(writer)
             while not stopping:
                 g += 1
                 gens, stopping = self._generation(writer, g, gens, done, rngs, mig_rng)
@@ -327,6 +331,8 @@ class IslandRunner:
         assessed, migrated, recorded and committed; the islands, and whether the run
         stops after it."""
         t0 = time.perf_counter()
+        if gens is not None and self.stages and self.stages[0].memetic:
+            gens = [stage.improve(x) for stage, x in zip(self.stages, gens)]
         if gens is None:
             genomes = [self.encoding.random(r, self.config.population) for r in rngs]
         else:

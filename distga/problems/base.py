@@ -45,6 +45,13 @@ class Evaluation:
             self.diverged[index],
         )
 
+    def replace_rows(self, index: np.ndarray, other: Evaluation) -> Evaluation:
+        """A copy with the rows at ``index`` replaced by ``other``'s."""
+        out = [a.copy() for a in (self.objective, self.constraints, self.peaks, self.diverged)]
+        for a, b in zip(out, (other.objective, other.constraints, other.peaks, other.diverged)):
+            a[index] = b
+        return Evaluation(*out)
+
     @staticmethod
     def concatenate(parts: Sequence[Evaluation], n_constraints: int, n_peaks: int) -> Evaluation:
         if not parts:

@@ -7,7 +7,8 @@ Layout::
                    diverged, feasible, analysed (R,) bool (False: a cache hit),
                    phase (R,) uint8 (index into the attribute ``phases``),
                    step (R,) int64 (the batch: rows of one step were asked for together),
-                   island (R,) int32 (the population whose elites the batch refines)
+                   island (R,) int32 (the population whose elites the batch refines),
+                   generation (R,) int32 (the GA's generation the batch came after)
     /refined/      design (n_var), objective, constraints (m), feasible: the best design
                    off the grid (NaN until the refinement ends)
     / attrs        refinement_rows (the commit marker: readers trust that many rows),
@@ -37,6 +38,7 @@ COLUMNS = {
     "phase": ("", np.uint8),
     "step": ("", np.int64),
     "island": ("", np.int32),
+    "generation": ("", np.int32),
 }
 
 
@@ -121,7 +123,8 @@ def read(f: h5py.File) -> dict[str, np.ndarray] | None:
     n = int(f.attrs[MARKER])
     g = f[GROUP]
     out = {name: g[name][:n] for name in COLUMNS if name in g}
-    out.setdefault("island", np.zeros(n, np.int32))  # one population before the column
+    out.setdefault("island", np.zeros(n, np.int32))  # logs before these columns
+    out.setdefault("generation", np.zeros(n, np.int32))
     out["phases"] = tuple(str(g.attrs["phases"]).split(","))
     return out
 
