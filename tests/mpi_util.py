@@ -52,6 +52,24 @@ def own_lines(stderr: str) -> list[str]:
     return lines
 
 
+def rank_pid(out, rank: int) -> int:
+    """The pid of MPI rank ``rank`` of the run writing ``out`` (from /proc)."""
+    keys = {f"{v}={rank}".encode() for v in ("PMI_RANK", "OMPI_COMM_WORLD_RANK")}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/cmdline", "rb") as fh:
+                cmd = fh.read()
+            with open(f"/proc/{d}/environ", "rb") as fh:
+                env = set(fh.read().split(b"\0"))
+        except OSError:
+            continue
+        if str(out).encode() in cmd and keys & env:
+            return int(d)
+    raise AssertionError(f"no rank {rank} found for {out}")
+
+
 def distga_cmd() -> list[str]:
     return [sys.executable, "-m", "distga"]
 

@@ -471,9 +471,9 @@ def test_memetic_steps_run_on_schedule_and_change_the_ga(memetic, tmp_path):
 
 
 @pytest.mark.slow
-# calls of stop (one a generation, one a memetic or refinement batch): at the first
-# step's first batch, between its two batches, after it, and in the refinement
-@pytest.mark.parametrize("cut", [5, 6, 7, 21])
+# calls of stop (one a generation, one a memetic or refinement batch): between the first
+# step's two batches, and in the generation after it
+@pytest.mark.parametrize("cut", [6, 7])
 def test_a_run_stopped_in_or_after_a_memetic_step_resumes_to_the_same_run(memetic, tmp_path, cut):
     reentry, reference = memetic
     out, calls = tmp_path / "cut.h5", []

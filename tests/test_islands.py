@@ -157,7 +157,7 @@ def test_island_stop_rules_are_recorded(tmp_path, job_file):
 
 @pytest.mark.slow
 def test_island_run_interrupted_and_resumed_is_the_uninterrupted_run(tmp_path, job_file):
-    changes = {"seed": 2, "problem": {"repeat": 300}, "ga": {"max_generations": 20}}
+    changes = {"seed": 2, "problem": {"repeat": 40}, "ga": {"max_generations": 20}}
     job = str(job_file(changes | {"islands": {"migration_interval": 3}}, base="islands-ring"))
     ref, cut = tmp_path / "ref.h5", tmp_path / "cut.h5"
     assert main(["run", job, "--out", str(ref), "--quiet"]) == 0

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from mpi_util import REPO, mpiexec, stop_signal, wait_for_writer
+from mpi_util import REPO, mpiexec, rank_pid, stop_signal, wait_for_writer
 
 from distga.cli import main
 from distga.runlog import RunReader
@@ -83,14 +83,22 @@ def _same_as_reference(path, reference):
 def test_repeats_of_the_signal_within_a_second_keep_exit_75(tmp_path, slow_run):
     """A scheduler and mpiexec both deliver the time-limit signal: repeats within the
     debounce second, which land while the ranks shut down, must not kill them (Python puts
-    the default action back before MPI finalises)."""
+    the default action back before MPI finalises). The first goes to mpiexec, which
+    forwards it; the repeats to the ranks, as a scheduler sends them (repeats to MPICH's
+    mpiexec itself can kill the launcher as its ranks end: docs/troubleshooting.md)."""
     out = tmp_path / "r.h5"
     p = _spawn([*slow_run, "--out", str(out)], n=2)
     _wait_generations(out, 3, p)
+    ranks = [rank_pid(out, r) for r in (0, 1)]
+    p.send_signal(stop_signal())
     t0 = time.monotonic()
     while time.monotonic() - t0 < 0.9 and p.poll() is None:
-        p.send_signal(stop_signal())  # to mpiexec, which forwards it to the ranks
         time.sleep(0.05)
+        for pid in ranks:
+            try:
+                os.kill(pid, stop_signal())
+            except ProcessLookupError:  # that rank has ended
+                pass
     _, err = p.communicate(timeout=30)
     assert p.returncode == 75, err
     with RunReader(out) as r:

@@ -8,7 +8,7 @@ import subprocess
 import time
 
 import pytest
-from mpi_util import stop_signal, wait_for_writer
+from mpi_util import rank_pid, stop_signal, wait_for_writer
 from test_resume import JOB, _same_as_reference, _spawn, _wait_generations, reference, slow_run
 
 from distga.cli import main
@@ -19,24 +19,6 @@ __all__ = ["reference", "slow_run"]  # test_resume's fixtures, shared
 # the job of test_resume's slow_run (the reference), as arguments after JOB
 SLOW = ["--seed", "4", "--quiet", "--set", "problem.repeat=30"]
 SLOW += ["--set", "ga.population=40", "--set", "ga.max_generations=40"]
-
-
-def _rank_pid(out, rank: int) -> int:
-    """The pid of MPI rank ``rank`` of the run writing ``out`` (from /proc)."""
-    keys = {f"{v}={rank}".encode() for v in ("PMI_RANK", "OMPI_COMM_WORLD_RANK")}
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/cmdline", "rb") as fh:
-                cmd = fh.read()
-            with open(f"/proc/{d}/environ", "rb") as fh:
-                env = set(fh.read().split(b"\0"))
-        except OSError:
-            continue
-        if str(out).encode() in cmd and keys & env:
-            return int(d)
-    raise AssertionError(f"no rank {rank} found for {out}")
 
 
 def _writer_pid(out) -> int:
@@ -98,7 +80,7 @@ def _sigterm_while_frozen(out, n, freeze) -> None:
 @pytest.mark.mpi
 def test_a_frozen_worker_ends_the_run_naming_its_rank(tmp_path, reference):
     out = tmp_path / "w.h5"
-    p, pid = _frozen_run(out, 2, 2, lambda o: _rank_pid(o, 1))
+    p, pid = _frozen_run(out, 2, 2, lambda o: rank_pid(o, 1))
     try:
         _, err = _finish(p)
     finally:
@@ -114,7 +96,7 @@ def test_a_frozen_worker_ends_the_run_naming_its_rank(tmp_path, reference):
 @pytest.mark.mpi
 def test_sigterm_during_a_worker_stall_exits_75_soon(tmp_path, reference):
     out = tmp_path / "t.h5"
-    _sigterm_while_frozen(out, 2, lambda o: _rank_pid(o, 1))
+    _sigterm_while_frozen(out, 2, lambda o: rank_pid(o, 1))
     with RunReader(out) as r:
         assert r.status == "interrupted" and r.generations >= 3
     _resume_matches(out, reference)
