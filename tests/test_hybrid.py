@@ -512,3 +512,35 @@ def test_memetic_steps_are_the_same_on_two_ranks(memetic, tmp_path):
     r = run(args, n=2, timeout=300)
     assert r.returncode == 0, r.stderr
     _same_run(_history(out), reference)
+
+
+@pytest.mark.slow
+def test_island_memetic_steps_run_per_island_and_resume_mid_step(tmp_path, job_file):
+    job = str(
+        job_file(
+            ISLANDS
+            | {"hybrid": ISLANDS["hybrid"] | {"memetic_every": 4, "memetic_evaluations": 200}},
+            base="islands-ring",
+        )
+    )
+    ref, out, calls = tmp_path / "ref.h5", tmp_path / "cut.h5", []
+    assert _island_runner(load_job(job), ref).run().status == "max_generations"
+    rows = _refinement(ref)[0]
+    mem = rows["phase"] == 3
+    assert {(int(i), int(g)) for i, g in zip(rows["island"][mem], rows["generation"][mem])} == {
+        (i, g) for i in (0, 1) for g in (4, 8)
+    }
+
+    def stop():  # once a generation, once a batch (two a step): in island 1's first step
+        calls.append(1)
+        return len(calls) >= 8
+
+    assert _island_runner(load_job(job), out, stop).run().status == "interrupted"
+    with RunReader(out) as r:
+        cut = r.refinement()
+        assert r.generations == 4 and set(cut["island"][cut["phase"] == 3]) == {0, 1}
+    assert _island_runner(load_job(job), out).run(resume=True).status == "max_generations"
+    _same(_refinement(out), _refinement(ref))
+    with RunReader(ref) as a, RunReader(out) as b:
+        for i in range(2):
+            assert np.array_equal(a.population(i)["genomes"], b.population(i)["genomes"])
