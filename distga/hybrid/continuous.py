@@ -15,7 +15,6 @@ import warnings
 from collections.abc import Callable
 
 import numpy as np
-from scipy.optimize import minimize
 
 from .elites import better
 
@@ -120,6 +119,9 @@ def slsqp_refine(
 
 def _plain(p: Point, u0, differences, max_iterations: int) -> None:
     """SLSQP on min f(u) s.t. g(u) <= 0, 0 <= u <= 1."""
+    # imported here: SciPy takes most of a second, and most runs never refine
+    from scipy.optimize import minimize
+
     n = len(u0)
     minimize(
         lambda u: float(p.values(u)[0][0]),
@@ -140,6 +142,8 @@ def _plain(p: Point, u0, differences, max_iterations: int) -> None:
 
 def _epigraph(p: Point, u0, t0: float, differences, max_iterations: int) -> None:
     """SLSQP on min t s.t. peak_j(u) <= t, g(u) <= 0, 0 <= u <= 1, over z = (u, t)."""
+    from scipy.optimize import minimize
+
     n = len(u0)
 
     def cons(z):
