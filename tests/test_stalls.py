@@ -8,7 +8,7 @@ import subprocess
 import time
 
 import pytest
-from mpi_util import rank_pid, stop_signal, wait_for_writer
+from mpi_util import REPO, rank_pid, stop_signal, wait_for_writer
 from test_resume import JOB, _same_as_reference, _spawn, _wait_generations, reference, slow_run
 
 from distga.cli import main
@@ -50,10 +50,11 @@ def _resume_matches(out, reference) -> None:
     _same_as_reference(out, reference)
 
 
-def _frozen_run(out, stall: float, n, freeze):
-    """Start the SLOW job with ``parallel.stall_seconds = stall``, freeze the process
-    ``freeze(out)`` names once 3 generations are in; the process and the frozen pid."""
-    args = ["run", JOB, "--out", str(out), *SLOW, "--set", f"parallel.stall_seconds={stall}"]
+def _frozen_run(out, stall: float, n, freeze, job=JOB):
+    """Start the SLOW settings of ``job`` with ``parallel.stall_seconds = stall``, freeze
+    the process ``freeze(out)`` names once 3 generations are in; the process and the
+    frozen pid."""
+    args = ["run", job, "--out", str(out), *SLOW, "--set", f"parallel.stall_seconds={stall}"]
     p = _spawn([*args, "--set", "parallel.stall_factor=1"], n=n)
     _wait_generations(out, 3, p)
     pid = freeze(out)
@@ -61,10 +62,10 @@ def _frozen_run(out, stall: float, n, freeze):
     return p, pid
 
 
-def _sigterm_while_frozen(out, n, freeze) -> None:
+def _sigterm_while_frozen(out, n, freeze, job=JOB) -> None:
     """A run whose process ``freeze(out)`` is frozen (no stall limit in sight), then the
     stop signal (to mpiexec, which forwards it to the ranks): it must exit 75 within 10 s."""
-    p, pid = _frozen_run(out, 600, n, freeze)
+    p, pid = _frozen_run(out, 600, n, freeze, job)
     try:
         time.sleep(1.0)  # rank 0 is waiting for the frozen process by now
         t0 = time.monotonic()
@@ -126,3 +127,34 @@ def test_sigterm_during_a_writer_stall_exits_75_soon(tmp_path, reference, n):
     with RunReader(out) as r:
         assert r.generations >= 3
     _resume_matches(out, reference)
+
+
+ISLANDS = str(REPO / "jobs" / "islands-ring.toml")  # 2 islands: rank 1 leads island 1
+
+
+@pytest.mark.mpi
+def test_a_frozen_island_leader_ends_the_run_naming_its_rank(tmp_path):
+    out = tmp_path / "i.h5"
+    p, pid = _frozen_run(out, 2, 2, lambda o: rank_pid(o, 1), ISLANDS)
+    try:
+        _, err = _finish(p)
+    finally:
+        _release(pid)
+    assert p.returncode == 1, err
+    assert "rank 1 (the leader of island 1's ranks [1]) has not answered" in err
+    assert "Traceback" not in err, err
+    with RunReader(out) as r:
+        assert r.status == "failed" and "rank 1" in r.attrs["stop_reason"]
+        done = r.generations
+    assert done >= 3
+    assert main(["resume", str(out), "--quiet"]) == 0
+    with RunReader(out) as r:
+        assert r.status in ("converged", "max_generations") and r.generations > done
+
+
+@pytest.mark.mpi
+def test_sigterm_during_an_island_leader_stall_exits_75_soon(tmp_path):
+    out = tmp_path / "t.h5"
+    _sigterm_while_frozen(out, 2, lambda o: rank_pid(o, 1), ISLANDS)
+    with RunReader(out) as r:
+        assert r.status == "interrupted" and r.generations >= 3

@@ -12,13 +12,20 @@ turn). The result depends on the seed and the island count only.
 
 from __future__ import annotations
 
+import sys
+import time
+
 import numpy as np
 from mpi4py import MPI
 
-from ..evaluators.serial import RankTiming
+from ..evaluators.serial import Interrupted, RankTiming, Stalled
 from ..problems.base import Evaluation, Problem
 from .master_worker import (
     MIN_PARALLEL_SECONDS,
+    STALL_CHECK_SECONDS,
+    STALL_FACTOR,
+    STALL_SECONDS,
+    STOP_GRACE_SECONDS,
     MasterWorkerEvaluator,
     _poll,
     _unpack,
@@ -70,6 +77,12 @@ class MPIRouter:
         self._sends: list = []  # the task sends in flight
         self._timing = RankTiming.zeros(self.n_ranks)
         self.stop_requested = None
+        # a leader silent this long on a batch is stalled (``parallel.stall_seconds``)
+        self.stall_seconds = STALL_SECONDS
+        self.stall_factor = STALL_FACTOR
+        self.stalled: list[int] = []  # leaders found stalled: the close aborts the job
+        self._asked: dict[int, tuple[float, int]] = {}  # island -> (sent at, designs)
+        self._per_design: dict[int, float] = {}  # leader -> seconds a design, last batch
 
     def warm_up(self) -> float:
         return self.local.warm_up()
@@ -86,6 +99,7 @@ class MPIRouter:
         # its result for an earlier island waits for rank 0
         self._sends.append(self.world.Isend(msg, dest=leader, tag=TAG_ITASK))
         self._pending[island] = leader
+        self._asked[island] = (time.perf_counter(), len(designs))
 
     def collect(self) -> dict[int, Evaluation]:
         out = {}
@@ -97,7 +111,7 @@ class MPIRouter:
         self._local = []
         status = MPI.Status()
         for island, leader in self._pending.items():
-            _poll(self.world, leader, MPI.ANY_TAG, status)
+            self._wait(island, leader, status)
             if status.Get_tag() == TAG_IERROR:
                 raise_remote(self.world, status, TAG_IERROR)
             buf = np.empty(status.Get_count(MPI.DOUBLE))
@@ -112,6 +126,7 @@ class MPIRouter:
             for j, r in enumerate(self.island_ranks[island]):
                 self._add(r, t, j)
             rows = buf[2 + 4 * gs :].reshape(n, self._width)
+            self._per_design[leader] = (time.perf_counter() - self._asked[island][0]) / max(n, 1)
             out[island] = _unpack(rows, self.problem.n_constraints, self.problem.n_peaks)
         self._pending = {}
         MPI.Request.Waitall(self._sends)  # every result is in: the sends are done
@@ -128,7 +143,46 @@ class MPIRouter:
         t, self._timing = self._timing, RankTiming.zeros(self.n_ranks)
         return t
 
+    def _wait(self, island: int, leader: int, status) -> None:
+        """Wait for ``leader``'s answer to island ``island``'s batch: ``Stalled`` once it is
+        later than ``max(stall_seconds, stall_factor x`` the time its last batch gives
+        ``)`` (no limit on a leader's first batch, which may compile), ``Interrupted``
+        ``STOP_GRACE_SECONDS`` after a stop request (the close then aborts the job,
+        which a frozen rank would hold in MPI_Finalize)."""
+        start, n = self._asked[island]
+        per = self._per_design.get(leader)
+        limit = None if per is None else max(self.stall_seconds, self.stall_factor * per * n)
+        stop_at = None
+        while True:
+            at = time.perf_counter() + STALL_CHECK_SECONDS
+            if _poll(
+                self.world, leader, MPI.ANY_TAG, status, lambda at=at: time.perf_counter() > at
+            ):
+                return
+            now = time.perf_counter()
+            if stop_at is None and self.stop_requested is not None and self.stop_requested():
+                stop_at = now
+            group = (
+                f"rank {leader} (the leader of island {island}'s ranks {self.island_ranks[island]})"
+            )
+            if stop_at is not None and now - stop_at > STOP_GRACE_SECONDS:
+                self.stalled = [leader]
+                raise Interrupted(f"stop requested; {group} did not answer (stalled?)")
+            if limit is not None and now - start > limit:
+                self.stalled = [leader]
+                raise Stalled(
+                    f"{group} has not answered its batch for {now - start:.1f} s (limit "
+                    f"{limit:.3g} s: parallel.stall_seconds = {self.stall_seconds:g}, or "
+                    f"parallel.stall_factor = {self.stall_factor:g} times its expected "
+                    "time): stalled or frozen; the run ends with its last committed "
+                    "generation kept (resume it)"
+                )
+
     def close(self, exit_code: int = 0) -> None:
+        if self.stalled:  # the log is closed by now: end every rank (exit code kept)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            self.world.Abort(exit_code or 1)
         self.local.close(exit_code)
         for leader in sorted({ranks[0] for ranks in self.island_ranks} - {0}):
             self.world.Send(np.array([float(exit_code)]), dest=leader, tag=TAG_ISTOP)

@@ -184,6 +184,8 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
 
             _, group, ranks = split_islands(comm, count)
             evaluator = MPIRouter(problem, comm, group, ranks, *setup["parallel"])
+            evaluator.stall_seconds = evaluator.local.stall_seconds = par["stall_seconds"]
+            evaluator.stall_factor = evaluator.local.stall_factor = par["stall_factor"]
         else:
             evaluator = MasterWorkerEvaluator(
                 problem, comm, *setup["parallel"][:2], min_parallel_seconds=setup["parallel"][2]
