@@ -301,3 +301,23 @@ def test_a_killed_writer_ends_the_run_with_its_message_and_the_log_resumes(
         assert r.status == "running" and r.generations >= 3  # nobody left to mark it
     assert main(["resume", str(out), "--quiet"]) == 0
     _same_as_reference(out, reference)
+
+
+@pytest.mark.slow
+def test_two_resumes_at_once_one_goes_on_the_other_is_refused_in_one_line(
+    tmp_path, slow_run, reference
+):
+    out = tmp_path / "two.h5"
+    p = _spawn([*slow_run, "--out", str(out)])
+    _wait_generations(out, 5, p)
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=30) == 75
+    resumes = [_spawn(["resume", str(out), "--quiet"]) for _ in range(2)]
+    errs = [q.communicate(timeout=120)[1] for q in resumes]
+    results = [(q.returncode, err) for q, err in zip(resumes, errs)]
+    codes = sorted(code for code, _ in results)
+    assert codes == [0, 2], results
+    (err,) = [err for code, err in results if code == 2]
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("distga: error:"), err
+    _same_as_reference(out, reference)  # the winner's run, unharmed
