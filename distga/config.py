@@ -14,11 +14,10 @@ import json
 import math
 import os
 import sys
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from .cache import SCOPES
 from .evaluators import BACKENDS

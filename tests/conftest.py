@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import itertools
 import json
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-import tomllib
 
 JOBS = Path(__file__).resolve().parents[1] / "jobs"
 
