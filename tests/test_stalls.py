@@ -103,6 +103,7 @@ def test_sigterm_during_a_worker_stall_exits_75_soon(tmp_path, reference):
     _resume_matches(out, reference)
 
 
+@pytest.mark.slow  # real processes, a stall waited out
 def test_a_frozen_writer_ends_the_run_naming_it(tmp_path, reference):
     out = tmp_path / "f.h5"
     p, pid = _frozen_run(out, 2, None, _writer_pid)
@@ -119,6 +120,7 @@ def test_a_frozen_writer_ends_the_run_naming_it(tmp_path, reference):
     _resume_matches(out, reference)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [None, pytest.param(2, marks=pytest.mark.mpi)])
 def test_sigterm_during_a_writer_stall_exits_75_soon(tmp_path, reference, n):
     out = tmp_path / "s.h5"
