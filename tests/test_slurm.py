@@ -33,7 +33,7 @@ SETS = "cache.scope=none ga.stop_share=1.0"
 COST = "problem.repeat=100 ga.max_generations=1000000"  # the same history as repeat 1
 SEED = "3"
 MORE = 5  # generations the resumed attempt must add before the job is cancelled
-pytestmark = [pytest.mark.slurm, pytest.mark.timeout(1800)]
+pytestmark = [pytest.mark.slurm, pytest.mark.slow, pytest.mark.timeout(1800)]
 
 
 def _cluster_or_skip() -> None:
