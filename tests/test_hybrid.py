@@ -466,6 +466,7 @@ def test_memetic_steps_run_on_schedule_and_change_the_ga(memetic, tmp_path):
         assert 3 not in r.refinement()["phase"]  # no memetic rows without the key
     after = np.unique(rows["generation"][rows["phase"] == 3])
     assert set(after) == {4, 8}  # every 4 generations, not after the last (12)
+    assert refinement[3] == refinement[4]  # attribute analyses: the GA's, memetic's, refinement's
     assert np.array_equal(history["genomes"][:4], base[:4])  # the same GA up to the first step
     assert not np.array_equal(history["genomes"][4], base[4])  # then bred from its result
 
