@@ -106,8 +106,9 @@ class HybridStage:
         ``resume_rows``): the memetic steps before the last one done (their designs in
         the caches), every later batch to replay (``RunReader.refinement``)."""
         generations = 0 if data is None else len(data["objective"])
-        for i in range(generations - 1):  # the schedule as the run left it
-            self.schedule.due(i + 1, data["objective"][i], data["constraints"][i])
+        if self.config.memetic_stagnation > 0:  # the only schedule with a state to restore
+            for i in range(generations - 1):
+                self.schedule.due(i + 1, data["objective"][i], data["constraints"][i])
         if rows is None:
             return
         mine = np.flatnonzero(rows["island"] == (self.island or 0))

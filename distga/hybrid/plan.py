@@ -93,7 +93,7 @@ class HybridConfig:
 
     @classmethod
     def kinds(cls) -> dict[str, type]:
-        """Each setting's type (bool, int or float), from the fields' annotations."""
+        """Each setting's type (bool, int, float or str), from the fields' annotations."""
         types = {"bool": bool, "int": int, "float": float, "str": str}
         return {f.name: types[str(f.type)] for f in dataclasses.fields(cls)}
 
@@ -101,9 +101,10 @@ class HybridConfig:
         def bad(key, allowed, value):
             raise ValueError(f"hybrid.{key} must be {allowed}; got {value!r}")
 
+        kinds = self.kinds()
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            kind = self.kinds()[f.name]
+            kind = kinds[f.name]
             if kind is float and isinstance(v, int) and not isinstance(v, bool):
                 v = float(v)
             if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):

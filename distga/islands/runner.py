@@ -237,7 +237,9 @@ class IslandRunner:
         return met or g >= self.config.max_generations
 
     def _result(self, status: str, reason: str, g: int, seconds: float) -> RunResult:
-        analyses = self.refined_analyses or sum(c.total_new for c in self.cached)
+        analyses = self.refined_analyses
+        if analyses is None:  # no refinement ran
+            analyses = sum(c.total_new for c in self.cached)
         return RunResult(
             status, reason, g, self.best or {}, analyses, seconds, self.out, self.problem.names
         )
@@ -353,9 +355,9 @@ class IslandRunner:
             gens, records = migrate(
                 gens,
                 edges,
-                self.isl["migrants"],
-                self.isl["emigrants"],
-                self.isl["replacement"],
+                isl["migrants"],
+                isl["emigrants"],
+                isl["replacement"],
                 mig_rng,
                 self.encoding,
                 self.config,

@@ -153,6 +153,7 @@ class MPIRouter:
         per = self._per_design.get(leader)
         limit = None if per is None else max(self.stall_seconds, self.stall_factor * per * n)
         stop_at = None
+        group = f"rank {leader} (the leader of island {island}'s ranks {self.island_ranks[island]})"
         while True:
             at = time.perf_counter() + STALL_CHECK_SECONDS
             if _poll(
@@ -162,9 +163,6 @@ class MPIRouter:
             now = time.perf_counter()
             if stop_at is None and self.stop_requested is not None and self.stop_requested():
                 stop_at = now
-            group = (
-                f"rank {leader} (the leader of island {island}'s ranks {self.island_ranks[island]})"
-            )
             if stop_at is not None and now - stop_at > STOP_GRACE_SECONDS:
                 self.stalled = [leader]
                 raise Interrupted(f"stop requested; {group} did not answer (stalled?)")
