@@ -28,7 +28,14 @@ from .hybrid import PHASES
 from .hybrid_stage import HybridStage, refine_populations
 from .problems import Evaluation, make_problem
 from .protocols import Evaluator
-from .runlog import UNFINISHED, RunReader, WriterProcess, repair, writer_process
+from .runlog import (
+    UNFINISHED,
+    RunReader,
+    WriterProcess,
+    refuse_in_use,
+    repair,
+    writer_process,
+)
 from .runlog.hdf5 import pack_rng_state, rng_state_text
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
@@ -417,7 +424,9 @@ def _resumed_attrs(n_ranks: int, library: str) -> dict:
 
 
 def has_generations(path) -> bool:
-    """Whether the run log at ``path`` holds a complete generation to resume from."""
+    """Whether the run log at ``path`` holds a complete generation to resume from; a log
+    that another run writes is refused (``LogInUse``) before it is read."""
+    refuse_in_use(path)
     with RunReader(path) as reader:
         return reader.generations > 0
 

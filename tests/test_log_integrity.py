@@ -348,3 +348,44 @@ def test_a_failed_read_of_a_live_log_is_tried_again_not_trusted(tmp_path):
     with pytest.raises(RunLogError, match="spurious"):  # no live writer: trusted at once
         read_retrying(out, flaky)
     assert answers == [0]
+
+
+# a writer between its open of a log and its switch to SWMR mode, as a resume's writer is
+_HALF_OPEN = """
+import sys, time
+import h5py
+from distga.runlog.lock import LogLock
+lock = LogLock(sys.argv[1])
+assert lock.acquire()
+f = h5py.File(sys.argv[1], "r+", libver="latest")
+print("open", flush=True)
+time.sleep(0.25)
+f.swmr_mode = True
+print("swmr", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_a_log_opened_by_a_writer_not_yet_in_swmr_mode_is_read_once_it_is(tmp_path, logs):
+    out = _copy(logs["finished"], tmp_path, "half.h5")
+    with RunReader(out) as r:
+        generations = r.generations
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HALF_OPEN, str(out)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    try:
+        assert holder.stdout.readline() == "open\n"
+        with RunReader(out) as r:  # refused by HDF5 until the switch: tried again, then read
+            assert r.generations == generations
+        assert holder.stdout.readline() == "swmr\n"
+        # a second resume of a log that a run writes: refused in one line, the log unharmed
+        assert main(["resume", str(out), "--quiet"]) == 2
+    finally:
+        holder.communicate(input="", timeout=30)
+    with RunReader(out) as r:
+        r.check_sums()
+        assert r.generations == generations

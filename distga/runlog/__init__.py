@@ -17,6 +17,7 @@ from .hdf5 import (
     RunWriter,
     library_versions,
     read_retrying,
+    refuse_in_use,
     repair,
 )
 from .lock import lock_path, locked
@@ -46,6 +47,7 @@ __all__ = [
     "lock_path",
     "locked",
     "read_retrying",
+    "refuse_in_use",
     "repair",
     "STALE_SECONDS",
     "WriterProcess",

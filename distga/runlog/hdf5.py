@@ -171,6 +171,13 @@ def _in_use(path) -> LogInUse:
     )
 
 
+def refuse_in_use(path: str | os.PathLike) -> None:
+    """Raise ``LogInUse`` where another run's writer holds the lock of the log ``path``:
+    a resume asks first, before it reads a log that another process may be writing."""
+    if locked(path):
+        raise _in_use(path)
+
+
 class DiskFull(RunLogError):
     """A write to the run log found no space left on its device (or the quota used up)."""
 
@@ -828,12 +835,7 @@ def _open_read(path) -> h5py.File:
     if not h5py.is_hdf5(p):
         raise RunLogError(f"{p}: not an HDF5 file (or truncated)")
     _check_end(p)
-    try:
-        f = _open_swmr(p)
-    except (OSError, RuntimeError, ValueError) as e:
-        raise RunLogError(
-            f"{p}: cannot be opened as a run log, truncated or corrupt ({e})"
-        ) from None
+    f = _open_swmr_live(p)
     try:
         fmt, version = f.attrs.get("format"), f.attrs.get("format_version")
     except DAMAGED as e:  # a damaged root group: a KeyError from h5py too
@@ -890,6 +892,28 @@ def _read_attempts_setter():
     return fn
 
 
+LIVE_TRIES = 5  # a read of a live log that fails is tried this often
+LIVE_PAUSE = 0.1  # seconds between the tries
+
+
+def _open_swmr_live(p: Path) -> h5py.File:
+    """``_open_swmr``, tried again while the log's writer is alive: between its open and
+    its switch to SWMR mode (milliseconds) a writer's log refuses SWMR readers."""
+    for _ in range(LIVE_TRIES - 1):
+        try:
+            return _open_swmr(p)
+        except (OSError, RuntimeError, ValueError):
+            if not locked(p):
+                break
+        time.sleep(LIVE_PAUSE)
+    try:
+        return _open_swmr(p)
+    except (OSError, RuntimeError, ValueError) as e:
+        raise RunLogError(
+            f"{p}: cannot be opened as a run log, truncated or corrupt ({e})"
+        ) from None
+
+
 def _open_swmr(p: Path) -> h5py.File:
     """Open ``p`` read-only as a SWMR reader that gives up on a damaged metadata block
     within ``SWMR_READ_ATTEMPTS`` tries, instead of for ever."""
@@ -901,10 +925,6 @@ def _open_swmr(p: Path) -> h5py.File:
         setter(fapl.id, SWMR_READ_ATTEMPTS)
     flags = h5py.h5f.ACC_RDONLY | h5py.h5f.ACC_SWMR_READ
     return h5py.File(h5py.h5f.open(os.fsencode(p), flags, fapl=fapl))
-
-
-LIVE_TRIES = 5  # a read of a live log that fails is tried this often
-LIVE_PAUSE = 0.1  # seconds between the tries
 
 
 def read_retrying(path: str | os.PathLike, read: Callable[[], T]) -> T:
