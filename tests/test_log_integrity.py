@@ -162,9 +162,11 @@ def _overwrite_row(path, dataset, row, nbytes=8):
     with h5py.File(path, "r", swmr=True, locking=False) as f:
         ds = f[dataset]
         info = ds.id.get_chunk_info_by_coord((row,) + (0,) * (ds.ndim - 1))
-        assert info.filter_mask == 0 and info.size >= nbytes
+        row_bytes = ds.dtype.itemsize * int(np.prod(ds.shape[1:], dtype=np.int64))
+        at = (row % ds.chunks[0]) * row_bytes  # the row's place in its chunk
+        assert info.filter_mask == 0 and info.size >= at + nbytes
     with open(path, "r+b") as fh:
-        fh.seek(info.byte_offset)
+        fh.seek(info.byte_offset + at)
         fh.write(np.random.default_rng(row).bytes(nbytes))
 
 

@@ -119,3 +119,51 @@ def test_rows_kept_for_a_resume_are_not_used_for_a_changed_file(logs, tmp_path):
     with RunReader(path) as r, h5py.File(path, "r", locking=False) as f:
         rows = r.resume_rows(0)
         assert np.array_equal(rows["objective"], f["populations/0/objective"][: r.generations])
+
+
+def _one_row_copy(src, dst) -> None:
+    """A copy of the log ``src`` whose per-generation datasets have one chunk a row."""
+    with h5py.File(src, "r", locking=False) as a, h5py.File(dst, "w", libver="latest") as b:
+        for k, v in a.attrs.items():
+            b.attrs[k] = v
+
+        def copy(name, obj):
+            if isinstance(obj, h5py.Group):
+                b.require_group(name)
+            elif obj.ndim and obj.maxshape[0] is None and name != "migrations":
+                b.create_dataset(
+                    name,
+                    data=obj[()],
+                    maxshape=obj.maxshape,
+                    chunks=(1, *obj.shape[1:]),
+                    compression=obj.compression,
+                )
+            else:
+                a.copy(obj, b, name=name)
+
+        a.visititems(copy)
+
+
+def test_logs_are_chunked_in_runs_of_rows_and_one_row_logs_still_resume(logs, tmp_path):
+    whole, cut = logs
+    with h5py.File(whole, "r", locking=False) as f:
+        rows = {ds.name: ds.chunks[0] for ds in f["populations/0"].values()}
+        rows.update({ds.name: ds.chunks[0] for ds in f["timing"].values()})
+    # every dataset of a generation a row in runs of rows, but the compressed genomes
+    assert rows.pop("/populations/0/genomes") == 1
+    assert min(rows.values()) > 1, rows
+    # a log of one chunk a row (as earlier versions wrote), resumed: the same history
+    old = tmp_path / "old.h5"
+    _one_row_copy(cut, old)
+    with h5py.File(old, "r", locking=False) as f:
+        assert f["populations/0/objective"].chunks[0] == 1
+        assert f["timing/rank_busy"].chunks[0] == 1
+    _interrupt_with_room(old, TOTAL)
+    assert main(["resume", str(old), "--quiet"]) == 0
+    with RunReader(whole) as a, RunReader(old) as b:
+        b.check_sums()
+        assert b.generations == TOTAL
+        pa, pb = a.population(0), b.population(0)
+        for k in pa:
+            if k != "wall_time":
+                assert np.array_equal(pa[k], pb[k]), k

@@ -23,6 +23,7 @@ import zlib
 import numpy as np
 
 CHECKSUMS = "checksums"
+ROWS_BYTES = 4 << 20  # rows are joined to be summed this many bytes at a time
 TIMING_ORDER = ("rank_busy", "rank_comm", "rank_idle", "rank_designs", "master_overhead", "n_ranks")
 
 
@@ -44,11 +45,18 @@ def row_crc(values) -> int:
 def rows_crc(arrays: list[np.ndarray], n: int) -> np.ndarray:
     """The CRC-32 of each of the first ``n`` rows of ``arrays`` taken together (the row
     ``r`` of each, in order): what ``row_crc`` gave each row as it was written."""
+    out = np.zeros(n, np.uint32)
     if n == 0:
-        return np.zeros(0, np.uint32)
+        return out
     parts = [np.ascontiguousarray(a[:n]).view(np.uint8).reshape(n, -1) for a in arrays]
-    rows = np.ascontiguousarray(np.hstack(parts))
-    return np.fromiter((zlib.crc32(r) for r in rows), np.uint32, count=n)
+    width = sum(p.shape[1] for p in parts)
+    step = max(1, ROWS_BYTES // max(width, 1))
+    buf = np.empty((min(step, n), width), np.uint8)  # a few rows joined at a time, reused
+    for start in range(0, n, step):
+        m = min(step, n - start)
+        np.concatenate([p[start : start + m] for p in parts], axis=1, out=buf[:m])
+        out[start : start + m] = [zlib.crc32(r) for r in buf[:m]]
+    return out
 
 
 def first_bad_part(f, n: int, pops: list[list[np.ndarray]], read=None) -> str | None:

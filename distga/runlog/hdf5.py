@@ -90,6 +90,23 @@ _PER_GENERATION = {
     "rng_state": ("", f"S{RNG_BYTES}", None),
 }
 _TIMING = ("rank_busy", "rank_comm", "rank_idle", "rank_designs")
+# Per-generation datasets are chunked in runs of rows of about this many bytes (shared
+# by the islands; at most CHUNK_ROWS rows): a resume reads a long log in few chunks. An
+# unfiltered chunk is rewritten in place as rows are added, its committed rows with the
+# same bytes, so a killed writer never changes them; a compressed one would move, so it
+# keeps one row. A chunk is allocated whole: the budget bounds a short run's file.
+CHUNK_BYTES = 16 * 1024
+CHUNK_ROWS = 64
+
+
+def chunk_rows(tail: tuple, dtype, compressed: bool = False, islands: int = 1) -> int:
+    """The rows of a chunk of a per-generation dataset of rows of shape ``tail``."""
+    if compressed:
+        return 1
+    row = int(np.prod(tail, dtype=np.int64)) * np.dtype(dtype).itemsize
+    return max(1, min(CHUNK_ROWS, CHUNK_BYTES // islands // max(row, 1)))
+
+
 _MIGRATION_FIELDS = ("generation", "source", "target", "objective")
 
 
@@ -386,7 +403,7 @@ class RunWriter:
                     name,
                     shape=(0, *tail),
                     maxshape=(None, *tail),
-                    chunks=(1, *tail),
+                    chunks=(chunk_rows(tail, dtype, comp is not None, n_islands), *tail),
                     dtype=dtype,
                     compression=comp,
                 )
@@ -396,13 +413,13 @@ class RunWriter:
                 name,
                 shape=(0, n_ranks),
                 maxshape=(None, n_ranks),
-                chunks=(1, n_ranks),
+                chunks=(chunk_rows((n_ranks,), np.float64), n_ranks),
                 dtype=np.int64 if name == "rank_designs" else np.float64,
             )
-        t.create_dataset(
-            "master_overhead", shape=(0,), maxshape=(None,), chunks=(1,), dtype=np.float64
-        )
-        t.create_dataset("n_ranks", shape=(0,), maxshape=(None,), chunks=(1,), dtype=np.int64)
+        for name, dtype in (("master_overhead", np.float64), ("n_ranks", np.int64)):
+            t.create_dataset(
+                name, shape=(0,), maxshape=(None,), chunks=(chunk_rows((), dtype),), dtype=dtype
+            )
         b = f.create_group("best")
         b.create_dataset("design", data=np.full(n_var, np.nan))
         b.create_dataset("genome", data=np.zeros(genome_length, np.uint8))
@@ -436,7 +453,11 @@ class RunWriter:
         f.create_dataset("migrations", shape=(0,), maxshape=(None,), chunks=(256,), dtype=mig)
         k = checksums.width(n_islands)
         f.create_dataset(
-            CHECKSUMS, shape=(0, k), maxshape=(None, k), chunks=(1, k), dtype=np.uint32
+            CHECKSUMS,
+            shape=(0, k),
+            maxshape=(None, k),
+            chunks=(chunk_rows((k,), np.uint32), k),
+            dtype=np.uint32,
         )
         self._bind()
         f.flush()
@@ -463,9 +484,9 @@ class RunWriter:
             del t[name]
             new = np.zeros((old.shape[0], n_ranks), old.dtype)
             new[:, :width] = old
-            # blocks of rows: one chunk a row would be written one at a time (seconds for
-            # a long log); appends go through a selection, as fast
-            chunks = (_Rows.BLOCK, n_ranks)
+            # runs of rows: one chunk a row would be written one at a time (seconds for a
+            # long log); appends go through a selection, as fast
+            chunks = (chunk_rows((n_ranks,), old.dtype), n_ranks)
             t.create_dataset(name, data=new, maxshape=(None, n_ranks), chunks=chunks)
         self._sum_timing_again()
 
@@ -775,22 +796,24 @@ RESUME_FIELDS = ("genomes", "objective", "constraints", "peaks", "diverged")
 
 
 def read_rows(ds: h5py.Dataset, stop: int, fd: int | None = None) -> np.ndarray:
-    """Rows ``[0, stop)`` of a dataset of one chunk a row (the generations), in bulk.
+    """Rows ``[0, stop)`` of a dataset whose first axis is the generation, in bulk.
 
-    HDF5 reads such a dataset one chunk at a time, some 10-150 us each (a 20,000
-    generation log took seconds a dataset). Here the chunk index is walked once
+    HDF5 reads a dataset one chunk at a time, some 10-150 us each (a 20,000 generation
+    log of one chunk a row took seconds a dataset). Here the chunk index is walked once
     (``chunk_iter``), each chunk's bytes are read from the file ``fd`` as they are, and
-    put in place together, decompressed by a compiled loop where h5py's LZF filter made
-    them. Another filter or layout, or an h5py without ``chunk_iter``, goes through
-    HDF5. Rows never written read as zeros, as HDF5 gives them.
+    put in place together: unfiltered chunks of any number of rows, and LZF-compressed
+    chunks of one row, decompressed by a compiled loop. Another filter or layout, or an
+    h5py without ``chunk_iter``, goes through HDF5. Rows never written read as zeros,
+    as HDF5 gives them.
     """
     tail = ds.shape[1:]
     plist = ds.id.get_create_plist()
     filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+    rows_per = ds.chunks[0] if ds.chunks and ds.chunks[1:] == tail else 0
     if (
         fd is None
         or stop <= 0
-        or ds.chunks != (1, *tail)
+        or not (rows_per == 1 or (rows_per > 1 and not filters))
         or filters not in ([], [h5py.h5z.FILTER_LZF])
         or not hasattr(ds.id, "chunk_iter")
     ):
@@ -805,23 +828,35 @@ def read_rows(ds: h5py.Dataset, stop: int, fd: int | None = None) -> np.ndarray:
     rows, offsets, sizes, masks = (np.ascontiguousarray(c) for c in at[at[:, 0] < stop].T)
     out = np.zeros((stop, *tail), ds.dtype)
     raw = out.view(np.uint8).reshape(stop, -1)
-    # one read a chunk (a map of the file would fault a page in for each, slower)
-    data = [os.pread(fd, n, at) for at, n in zip(offsets.tolist(), sizes.tolist())]
-    got = np.fromiter(map(len, data), np.int64, len(data))
-    src = np.frombuffer(b"".join(data), np.uint8)
     if filters:  # LZF: a compiled loop (numba, which the writer process never loads)
         from ._chunks import gather_rows
 
+        # one read a chunk (a map of the file would fault a page in for each, slower)
+        data = [os.pread(fd, n, at) for at, n in zip(offsets.tolist(), sizes.tolist())]
+        got = np.fromiter(map(len, data), np.int64, len(data))
+        src = np.frombuffer(b"".join(data), np.uint8)
         starts = np.concatenate([[0], np.cumsum(got)[:-1]]).astype(np.int64)
         bad = gather_rows(src, rows, starts, got, (masks & 1) == 0, raw)
     else:
-        wrong = np.flatnonzero((got != sizes) | (sizes != raw.shape[1]))
-        bad = int(wrong[0]) if len(wrong) else -1
-        if bad < 0:
-            raw[rows] = src.reshape(len(rows), raw.shape[1])
+        bad = _place_chunks(fd, raw, rows, offsets, sizes, rows_per)
     if bad >= 0:
         raise RunLogError(f"{ds.name}: the chunk of row {rows[bad]} cannot be read (damaged)")
     return out if out.dtype.isnative else out.astype(out.dtype.newbyteorder("="))
+
+
+def _place_chunks(fd: int, raw: np.ndarray, rows, offsets, sizes, rows_per: int) -> int:
+    """Read unfiltered chunks of ``rows_per`` rows each (first rows ``rows``, at
+    ``offsets`` in the file ``fd``) straight into ``raw``'s rows; the index of the first
+    chunk that is not whole, or -1."""
+    width, stop = raw.shape[1], raw.shape[0]
+    wrong = np.flatnonzero(sizes != rows_per * width)
+    if len(wrong):
+        return int(wrong[0])
+    for i, (first, at) in enumerate(zip(rows.tolist(), offsets.tolist())):
+        n = min(rows_per, stop - first)
+        if os.preadv(fd, [raw[first : first + n]], at) != n * width:
+            return i
+    return -1
 
 
 def _open_read(path) -> h5py.File:
