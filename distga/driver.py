@@ -36,7 +36,7 @@ from .runlog import (
     repair,
     writer_process,
 )
-from .runlog.hdf5 import pack_rng_state, rng_state_text
+from .runlog.layout import pack_rng_state, rng_state_text
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 # a resume rebuilds its cache from this many logged generations a call

@@ -310,7 +310,7 @@ def test_the_writer_holds_the_lock_for_the_logs_life(tmp_path):
 
 def _packed(row: dict) -> bytes:
     """A population row packed as the writer process sends it (``PACKED_ORDER``)."""
-    from distga.runlog.hdf5 import PACKED_ORDER, RNG_BYTES
+    from distga.runlog.layout import PACKED_ORDER, RNG_BYTES
 
     parts = []
     for name in PACKED_ORDER:

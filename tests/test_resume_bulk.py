@@ -10,8 +10,8 @@ from mpi_util import REPO
 
 from distga.cli import main
 from distga.config import job_from_text
-from distga.runlog import RunReader, RunWriter, hdf5
-from distga.runlog.hdf5 import read_rows
+from distga.runlog import RunReader, RunWriter, reader
+from distga.runlog.reader import read_rows
 
 pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the fast tier not
 
@@ -74,7 +74,7 @@ def test_resume_reads_each_row_once_and_gives_the_uninterrupted_history(logs, mo
     whole, cut = logs
     _interrupt_with_room(cut, TOTAL)
     through_hdf5, bulk = collections.Counter(), collections.Counter()
-    original, bulk_read = h5py.Dataset.__getitem__, hdf5.read_rows
+    original, bulk_read = h5py.Dataset.__getitem__, reader.read_rows
 
     def counted(self, key):
         if self.ndim and self.shape[0] >= CUT and isinstance(key, slice):
@@ -86,7 +86,7 @@ def test_resume_reads_each_row_once_and_gives_the_uninterrupted_history(logs, mo
         return bulk_read(ds, stop, fd)
 
     monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
-    monkeypatch.setattr(hdf5, "read_rows", counted_bulk)
+    monkeypatch.setattr(reader, "read_rows", counted_bulk)
     assert main(["resume", str(cut), "--quiet"]) == 0
     monkeypatch.undo()
     # every row once in bulk (the check before the warm-up reads the whole log to test its
@@ -111,7 +111,7 @@ def test_rows_kept_for_a_resume_are_not_used_for_a_changed_file(logs, tmp_path):
     path.write_bytes(cut.read_bytes())
     with RunReader(path) as r:
         r.verify(keep=True)
-    (kept,) = hdf5._kept.values()
+    (kept,) = reader._kept.values()
     kept["objective"][:] = np.nan  # what a stale copy would give
     w = RunWriter.reopen(path)
     w.set_status("interrupted", "changed")

@@ -350,7 +350,7 @@ def test_a_run_command_ends_through_its_exit_handlers_with_its_code(tmp_path):
 def test_a_packed_pcg64_state_is_stored_as_its_json(tmp_path):
     # rank 0 sends PCG64 states packed (two 128-bit integers); the log keeps the JSON of
     # bit_generator.state, whatever bytes the packed form ends in (zeros included)
-    from distga.runlog.hdf5 import pack_rng_state
+    from distga.runlog.layout import pack_rng_state
 
     states = []
     for seed, draws in ((1, 0), (2, 3), (3, 1)):

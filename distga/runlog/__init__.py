@@ -1,10 +1,10 @@
 """The HDF5 run log: one file a run, one row a generation, readable while written.
 
-Only this package imports h5py. See ``hdf5`` for the layout and the file-safety
-mechanism.
+Only this package imports h5py. ``layout`` gives the layout, ``writer`` the file-safety
+mechanism, ``reader`` the bulk reads and ``repair`` the mending of a killed log.
 """
 
-from .hdf5 import (
+from .layout import (
     DAMAGED,
     FORMAT,
     FORMAT_VERSION,
@@ -13,14 +13,12 @@ from .hdf5 import (
     DiskFull,
     LogInUse,
     RunLogError,
-    RunReader,
-    RunWriter,
     library_versions,
-    read_retrying,
     refuse_in_use,
-    repair,
 )
 from .lock import lock_path, locked
+from .reader import RunReader, read_retrying
+from .repair import repair
 from .service import (
     STALE_SECONDS,
     WriterProcess,
@@ -31,6 +29,7 @@ from .service import (
     writer_process,
     writer_state,
 )
+from .writer import RunWriter
 
 __all__ = [
     "DAMAGED",

@@ -4,7 +4,7 @@ The writer computes them from the values it writes and stores them at each commi
 before the commit marker, in the dataset ``checksums`` (G, n_islands + 4) uint32:
 
     column i < n_islands    population i's row: its datasets' bytes in the order of
-                            ``hdf5._PER_GENERATION``
+                            ``layout.PER_GENERATION``
     column n_islands        the timing row: ``TIMING_ORDER``
     column n_islands + 1    the ``migration_rng_state`` row (island runs; else 0)
     column n_islands + 2    the number of migration records committed so far

@@ -17,7 +17,7 @@ feeds it:
   on standard error. The file is clean, readable and can be resumed.
 
 Messages are length-prefixed frames of records, each a code and a length: a
-population row (its fields' buffers in ``hdf5.PACKED_ORDER``), a timing row, the best design as
+population row (its fields' buffers in ``layout.PACKED_ORDER``), a timing row, the best design as
 its index in a row, a commit, or a pickled ``(op, args, kwargs)`` for the rest;
 the child answers each frame with ``ok``, a pickled traceback, or a pickled
 ``LogInUse`` (another run took the log first: raised as it is, one line). Writes are queued
@@ -51,7 +51,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .hdf5 import PACKED_ORDER, RNG_BYTES, LogInUse, RunLogError, disk_full, no_space
+from .layout import PACKED_ORDER, RNG_BYTES, LogInUse, RunLogError, disk_full, no_space
 
 _FRAME = struct.Struct("<Q")  # a message's length
 _RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
@@ -713,7 +713,7 @@ def _ended_status(stopfd: int | None) -> tuple[str, str]:
 
 def _serve(rfd: int, wfd: int, stopfd: int | None = None) -> int:
     """The child's loop: apply each message's records, answer each message."""
-    from .hdf5 import RunWriter
+    from .writer import RunWriter
 
     sys.unraisablehook = _quiet_when_full
     sys.excepthook = _quiet_hook

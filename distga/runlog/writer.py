@@ -1,0 +1,620 @@
+"""Write a run log: made complete, then appended to a generation at a time.
+
+File safety. The file is created with ``libver="latest"``, every dataset made
+up front, then switched to SWMR (single writer, multiple readers) mode, all under
+a temporary name beside it (``.NAME.XXXXXXXX.creating``) that is then renamed to
+the log's: the log appears complete or not at all. After
+a generation is appended, every dataset is flushed and only then the root
+``generations`` attribute is bumped and the file flushed again: SWMR orders the
+writes so that the file on disk is consistent at every moment, and readers
+trust only the first ``generations`` rows. Readers open with ``swmr=True``, so
+``distga info`` reads a running or a killed run. A killed writer leaves the
+superblock marked "open for writing"; ``repair`` (used by ``--resume``) copies
+the committed generations into a fresh file and renames it over the old one.
+
+A writer holds the log's lock (``lock``) from its creation or reopening to its close,
+and ``repair`` holds it while it works: no two processes write one log. Readers
+bound HDF5's retries of a damaged metadata block (``SWMR_READ_ATTEMPTS``), so a
+damaged file is an error, not a hang; ``RunReader.check_sums`` finds rows whose
+bytes changed after they were written.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import stat
+import time
+import zlib
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import checksums, refinement
+from .checksums import CHECKSUMS, TIMING_ORDER
+from .layout import (
+    FORMAT,
+    FORMAT_VERSION,
+    PACKED_ORDER,
+    PER_GENERATION,
+    RANK_TIMING,
+    RNG_BYTES,
+    STATUSES,
+    LogInUse,
+    RunLogError,
+    chunk_rows,
+    in_use,
+    rng_state_text,
+)
+from .lock import LogLock
+from .reader import read_rows
+
+
+class _Rows:
+    """Fast row writes to a dataset whose first axis is the generation (low-level h5py).
+
+    The extent grows in blocks of ``BLOCK`` rows (an extent change is a metadata
+    update, as costly as the write itself); rows past the commit marker are not
+    part of the run, and ``trim`` cuts the extent to the committed rows at close.
+    A row that is a whole unfiltered chunk is written as that chunk (no selection,
+    no chunk cache, so the commit's flush has nothing of it left to write); the
+    others go through a selection with the memory type made once.
+    """
+
+    BLOCK = 64
+    __slots__ = ("ds", "tail", "dtype", "mtype", "mspace", "fspace", "length", "zeros", "count")
+
+    def __init__(self, ds: h5py.Dataset) -> None:
+        self.ds = ds
+        self.tail = ds.shape[1:]
+        self.dtype = ds.dtype
+        self.mtype = h5py.h5t.py_create(self.dtype)
+        whole = ds.chunks == (1, *self.tail) and ds.id.get_create_plist().get_nfilters() == 0
+        self.mspace = None if whole else h5py.h5s.create_simple((1, *self.tail))
+        self.length = ds.shape[0]
+        self.fspace = ds.id.get_space()
+        self.zeros = (0,) * len(self.tail)
+        self.count = int(np.prod(self.tail, dtype=np.int64))
+
+    def put(self, row: int, value) -> None:
+        dsid = self.ds.id
+        if row >= self.length:
+            self.length = (row // self.BLOCK + 1) * self.BLOCK
+            dsid.set_extent((self.length, *self.tail))
+            self.fspace = dsid.get_space()
+        arr = np.ascontiguousarray(value, dtype=self.dtype).reshape((1, *self.tail))
+        if self.mspace is None:
+            dsid.write_direct_chunk((row, *self.zeros), arr)
+            return
+        self.fspace.select_hyperslab((row, *self.zeros), (1, *self.tail))
+        dsid.write(self.mspace, self.fspace, arr, mtype=self.mtype)
+
+    def trim(self, rows: int) -> None:
+        if self.length != rows:
+            self.ds.id.set_extent((rows, *self.tail))
+            self.length = rows
+            self.fspace = self.ds.id.get_space()
+
+
+class RunWriter:
+    """Create a run log and append generations to it (one writer process).
+
+    Parameters
+    ----------
+    path : output file; must not exist unless ``overwrite``
+    attrs : root attributes (job, seed, n_ranks, ...) written at creation
+    n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks :
+        the fixed shapes of every dataset
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        attrs: dict,
+        *,
+        n_islands: int,
+        population: int,
+        genome_length: int,
+        n_var: int,
+        n_constraints: int,
+        n_peaks: int,
+        n_ranks: int,
+        overwrite: bool = False,
+        refinement_phases: tuple[str, ...] = (),
+    ) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not self.path.is_file():
+            raise RunLogError(f"{self.path}: not a regular file (a folder, device, pipe or socket)")
+        if not overwrite and self.path.exists():
+            raise _exists(self.path)
+        # made complete under a temporary name, then put in place: a process killed while it
+        # makes the datasets (about 1 s for 200 islands) leaves no half-made log behind
+        final = Path(os.path.realpath(self.path))  # through a link, its target, as "w" did
+        self._lock = LogLock(final)  # held until the close: no other run replaces it
+        if not self._lock.acquire():
+            raise in_use(self.path)
+        shapes = (n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks)
+        try:
+            self._make(final, attrs, overwrite, shapes, refinement_phases)
+        except BaseException:
+            self._lock.release()
+            raise
+        self.generations = 0
+
+    def _make(self, final: Path, attrs: dict, overwrite: bool, shapes: tuple, phases=()) -> None:
+        """Make the log complete under a temporary name, then put it in place (with the
+        hybrid's refinement datasets where ``phases`` names its phases)."""
+        tmp = new_sibling(final, ".creating")
+        try:
+            self.f = h5py.File(tmp, "w", libver="latest")
+            try:
+                if phases:  # the hybrid's rows, made before the switch to SWMR
+                    refinement.create(self.f, phases, *shapes[3:6])
+                self._create(attrs, *shapes)
+                put_in_place(tmp, final, overwrite)
+                self._identity = _file_identity(final)
+            except BaseException:
+                try:
+                    self.f.close()
+                except Exception:  # a full disk can fail the close too; keep the first error
+                    pass
+                raise
+        except BaseException:
+            if os.path.isfile(tmp):  # nothing half-made left (and nothing else removed)
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def reopen(
+        cls, path: str | os.PathLike, attrs: dict | None = None, n_ranks: int | None = None
+    ) -> RunWriter:
+        """Open an existing, cleanly closed run log to append to it; ``attrs`` are set
+        before the switch to SWMR mode (which allows no new attributes or datasets).
+
+        ``n_ranks``: the rank count of the run that goes on, which may differ from the
+        one before: the per-rank timing datasets grow to the larger of the two (earlier
+        generations read zero for ranks they did not have; narrower rows are padded
+        with zeros), and ``timing/n_ranks`` records each generation's count.
+        """
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self._lock = LogLock(self.path)
+        if not self._lock.acquire():
+            raise in_use(self.path)
+        try:
+            self._reopen(attrs, n_ranks)
+        except BaseException:
+            self._lock.release()
+            raise
+        return self
+
+    def _reopen(self, attrs: dict | None, n_ranks: int | None) -> None:
+        self.f = h5py.File(self.path, "r+", libver="latest")
+        self.generations = int(self.f.attrs["generations"])
+        for k, v in (attrs or {}).items():
+            self.f.attrs[k] = v
+        # running from here on, on disk before the reopen is answered: a check made
+        # meanwhile (another host's --resume) sees a run in progress
+        self.set_status("running", flush=False)
+        refinement.ensure_analyses(self.f)
+        self._fit_timing(n_ranks)
+        self._bind()
+        self.f.swmr_mode = True
+        self._identity = _file_identity(self.path)
+
+    def _create(
+        self, attrs, n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks
+    ):
+        f = self.f
+        f.attrs["format"] = FORMAT
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["status"] = "running"
+        f.attrs["stop_reason"] = ""
+        f.attrs["generations"] = 0
+        f.attrs["n_islands"] = n_islands
+        f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        refinement.ensure_analyses(f)
+        for k, v in attrs.items():
+            f.attrs[k] = v
+        dims = {
+            "P": population,
+            "L": genome_length,
+            "V": n_var,
+            "M": n_constraints,
+            "K": n_peaks,
+            "": None,
+        }
+        for i in range(n_islands):
+            g = f.create_group(f"populations/{i}")
+            for name, (key, dtype, comp) in PER_GENERATION.items():
+                tail = tuple(dims[c] for c in key)
+                g.create_dataset(
+                    name,
+                    shape=(0, *tail),
+                    maxshape=(None, *tail),
+                    chunks=(chunk_rows(tail, dtype, comp is not None, n_islands), *tail),
+                    dtype=dtype,
+                    compression=comp,
+                )
+        t = f.create_group("timing")
+        for name in RANK_TIMING:
+            t.create_dataset(
+                name,
+                shape=(0, n_ranks),
+                maxshape=(None, n_ranks),
+                chunks=(chunk_rows((n_ranks,), np.float64), n_ranks),
+                dtype=np.int64 if name == "rank_designs" else np.float64,
+            )
+        for name, dtype in (("master_overhead", np.float64), ("n_ranks", np.int64)):
+            t.create_dataset(
+                name, shape=(0,), maxshape=(None,), chunks=(chunk_rows((), dtype),), dtype=dtype
+            )
+        b = f.create_group("best")
+        b.create_dataset("design", data=np.full(n_var, np.nan))
+        b.create_dataset("genome", data=np.zeros(genome_length, np.uint8))
+        b.create_dataset("constraints", data=np.full(n_constraints, np.nan))
+        b.create_dataset("peaks", data=np.full(n_peaks, np.nan))
+        for name, dtype in (
+            ("objective", np.float64),
+            ("fitness", np.float64),
+            ("generation", np.int64),
+            ("population", np.int64),
+            ("feasible", np.bool_),
+        ):
+            b.create_dataset(name, data=np.zeros((), dtype))
+        if n_islands > 1:  # the migrations' own random stream, for resuming island runs
+            f.create_dataset(
+                "migration_rng_state",
+                shape=(0,),
+                maxshape=(None,),
+                chunks=(64,),
+                dtype=f"S{RNG_BYTES}",
+            )
+        mig = np.dtype(
+            [
+                ("generation", np.int64),
+                ("source", np.int64),
+                ("target", np.int64),
+                ("objective", np.float64),
+                ("genome", np.uint8, (genome_length,)),
+            ]
+        )
+        f.create_dataset("migrations", shape=(0,), maxshape=(None,), chunks=(256,), dtype=mig)
+        k = checksums.width(n_islands)
+        f.create_dataset(
+            CHECKSUMS,
+            shape=(0, k),
+            maxshape=(None, k),
+            chunks=(chunk_rows((k,), np.uint32), k),
+            dtype=np.uint32,
+        )
+        self._bind()
+        f.flush()
+        f.swmr_mode = True
+
+    def _fit_timing(self, n_ranks: int | None) -> None:
+        """Make room in ``timing/`` for ``n_ranks`` ranks (before SWMR: new datasets)."""
+        t = self.f["timing"]
+        if "n_ranks" not in t:  # a log from before the per-generation rank count
+            before = int(self.f.attrs["n_ranks"])
+            rows = t["master_overhead"].shape[0]
+            t.create_dataset(
+                "n_ranks", data=np.full(rows, before, np.int64), maxshape=(None,), chunks=(1,)
+            )
+        width = t["rank_busy"].shape[1]
+        if n_ranks is None or n_ranks <= width:
+            return
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            olds = {name: read_rows(t[name], t[name].shape[0], fd) for name in RANK_TIMING}
+        finally:
+            os.close(fd)
+        for name, old in olds.items():
+            del t[name]
+            new = np.zeros((old.shape[0], n_ranks), old.dtype)
+            new[:, :width] = old
+            # runs of rows: one chunk a row would be written one at a time (seconds for a
+            # long log); appends go through a selection, as fast
+            chunks = (chunk_rows((n_ranks,), old.dtype), n_ranks)
+            t.create_dataset(name, data=new, maxshape=(None, n_ranks), chunks=chunks)
+        self._sum_timing_again()
+
+    def _sum_timing_again(self) -> None:
+        """The timing rows' checksums, after their rows were widened with zeros."""
+        if CHECKSUMS not in self.f:
+            return
+        sums, t = self.f[CHECKSUMS], self.f["timing"]
+        n = min(sums.shape[0], t["rank_busy"].shape[0])
+        col = len(self.f["populations"])
+        sums[:n, col] = checksums.rows_crc([t[name] for name in TIMING_ORDER], n)
+
+    def _bind(self):
+        f = self.f
+        self.pops = [f[f"populations/{i}"] for i in range(int(f.attrs["n_islands"]))]
+        self.timing = f["timing"]
+        self.best = f["best"]
+        self.migrations = f["migrations"]
+        self._pop_rows = [{name: _Rows(g[name]) for name in PER_GENERATION} for g in self.pops]
+        self._timing_rows = {name: _Rows(ds) for name, ds in self.timing.items()}
+        if "migration_rng_state" in f:
+            self._timing_rows["migration_rng_state"] = _Rows(f["migration_rng_state"])
+        self._best = {name: (ds, h5py.h5t.py_create(ds.dtype)) for name, ds in self.best.items()}
+        self._marker = None  # opened after the switch to SWMR, which refuses open attributes
+        self._last_rows: dict[int, dict] = {}  # island -> its last appended row's fields
+        self._bind_sums()
+
+    def _bind_sums(self) -> None:
+        """The checksum rows (a log of an earlier version has none: none are written)."""
+        f = self.f
+        self._sums = _Rows(f[CHECKSUMS]) if CHECKSUMS in f else None
+        self._pending: dict[int, np.ndarray] = {}  # row -> its checksums, until committed
+        self._mig_total = (0, 0)  # migration records committed, and their CRC-32
+        n = int(f.attrs["generations"])
+        if self._sums is not None and n:
+            last = f[CHECKSUMS][n - 1]
+            k = len(self.pops)
+            self._mig_total = (int(last[k + 2]), int(last[k + 3]))
+
+    def _sum_row(self, row: int) -> np.ndarray:
+        if row not in self._pending:
+            self._pending[row] = np.zeros(self._sums.tail[0], np.uint32)
+        return self._pending[row]
+
+    def _put_sums(self, generations: int) -> None:
+        """Write the checksums of the rows that ``generations`` commits."""
+        count, crc = self._mig_total
+        k = len(self.pops)
+        for row in sorted(r for r in self._pending if r < generations):
+            sums = self._pending.pop(row)
+            sums[k + 2], sums[k + 3] = count, crc
+            self._sums.put(row, sums)
+
+    def append_population_packed(self, island: int, row: int, payload: bytes) -> None:
+        """Write generation ``row`` (0-based) of population ``island``, its fields packed
+        in ``PACKED_ORDER``; not yet committed."""
+        rows = self._pop_rows[island]
+        need = sum(r.count * r.dtype.itemsize for r in rows.values())
+        if need != len(payload):
+            raise RunLogError(
+                f"a packed row of population {island} holds {len(payload)} bytes, "
+                f"not the {need} its datasets need"
+            )
+        offset, fields, stored = 0, {}, {}
+        for name in PACKED_ORDER:
+            r = rows[name]
+            fields[name] = v = np.frombuffer(payload, r.dtype, count=r.count, offset=offset)
+            if name == "rng_state":
+                v = np.array([rng_state_text(v.tobytes())], dtype=r.dtype)  # all its bytes
+            r.put(row, v)
+            stored[name] = v
+            offset += r.count * r.dtype.itemsize
+        self._last_rows[island] = fields
+        if self._sums is not None:
+            self._sum_row(row)[island] = checksums.row_crc(stored[n] for n in PER_GENERATION)
+
+    def set_best_from_row(self, island: int, index: int, generation: int, feasible: bool) -> None:
+        """``set_best`` with design ``index`` of the population row last appended to
+        ``island``, found in generation ``generation``."""
+        f = self._last_rows.get(island)
+        if f is None:
+            raise RunLogError(f"population {island} has no appended row to take the best from")
+
+        def part(name, width):
+            return f[name][index * width : (index + 1) * width]
+
+        r = self._pop_rows[island]
+        self.set_best(
+            design=part("designs", r["designs"].tail[1]),
+            genome=part("genomes", r["genomes"].tail[1]),
+            objective=f["objective"][index],
+            fitness=f["fitness"][index],
+            constraints=part("constraints", r["constraints"].tail[1]),
+            peaks=part("peaks", r["peaks"].tail[1]),
+            generation=generation,
+            population=island,
+            feasible=feasible,
+        )
+
+    def append_timing(self, row: int, timing, master_overhead: float) -> None:
+        t = self._timing_rows
+        n = len(timing.busy)
+        width = t["rank_busy"].tail[0]
+        if n > width:
+            raise RunLogError(
+                f"timing of {n} ranks, but the log has room for {width} (reopen it with n_ranks)"
+            )
+        stored = []
+        for name, v in (
+            ("rank_busy", timing.busy),
+            ("rank_comm", timing.comm),
+            ("rank_idle", timing.idle),
+            ("rank_designs", timing.designs),
+        ):
+            if n < width:  # a resumed run on fewer ranks than before
+                v = np.concatenate([v, np.zeros(width - n, t[name].dtype)])
+            t[name].put(row, v)
+            stored.append(np.asarray(v, t[name].dtype))
+        t["master_overhead"].put(row, master_overhead)
+        t["n_ranks"].put(row, n)
+        if self._sums is not None:
+            stored += [np.float64(master_overhead), np.int64(n)]
+            self._sum_row(row)[len(self.pops)] = checksums.row_crc(stored)
+
+    def append_migration_rng(self, row: int, state: bytes) -> None:
+        self._timing_rows["migration_rng_state"].put(row, state)
+        if self._sums is not None:
+            stored = np.array(state, dtype=f"S{RNG_BYTES}")
+            self._sum_row(row)[len(self.pops) + 1] = checksums.row_crc([stored])
+
+    def append_migrations(self, records: list[tuple]) -> None:
+        """Append migrations ``(generation, source, target, objective, genome)``."""
+        if not records:
+            return
+        m = self.migrations
+        start = m.shape[0]
+        m.resize(start + len(records), axis=0)
+        arr = np.zeros(len(records), dtype=m.dtype)
+        for i, (gen, src, dst, obj, genome) in enumerate(records):
+            arr[i] = (gen, src, dst, obj, genome)
+        m[start:] = arr
+        count, crc = self._mig_total
+        self._mig_total = (count + len(arr), zlib.crc32(arr, crc))
+
+    def set_best(self, **values) -> None:
+        for k, v in values.items():
+            ds, mtype = self._best[k]
+            arr = np.ascontiguousarray(v, dtype=ds.dtype)
+            ds.id.write(h5py.h5s.ALL, h5py.h5s.ALL, arr, mtype=mtype)
+
+    def commit(self, generations: int) -> None:
+        """Flush the generation's data, then bump the ``generations`` marker and flush again.
+
+        The first flush puts every row on disk before the marker that makes
+        readers trust them; the second puts the marker on disk.
+        """
+        self._mark(generations)
+        self.f.flush()
+
+    def _mark(self, generations: int) -> None:
+        """Flush the rows written so far, then set the marker (not yet flushed)."""
+        if self._sums is not None:
+            self._put_sums(generations)
+        self.f.flush()
+        if self._marker is None:
+            self._marker = h5py.h5a.open(self.f.id, b"generations")
+        self._marker.write(np.array(generations, dtype=np.int64))
+        self.generations = generations
+
+    def finish(self, generations: int | None, status: str, stop_reason: str = "") -> None:
+        """``commit(generations)`` (unless None), ``set_status`` and ``close`` in one pass:
+        the rows go to disk before the marker, as in ``commit``; the marker, the status
+        and the datasets cut to length then go with the close's own flush (one flush
+        fewer than the three calls)."""
+        try:
+            if generations is not None:
+                self._mark(generations)
+            self.set_status(status, stop_reason, flush=False)
+        finally:
+            self.close()
+
+    def set_status(self, status: str, stop_reason: str = "", flush: bool = True) -> None:
+        if status not in STATUSES:
+            raise ValueError(f"status must be one of {STATUSES}")
+        self._set_text("status", status)
+        self._set_text("stop_reason", stop_reason)
+        if flush:
+            self.f.flush()
+
+    def set_attr(self, key: str, value) -> None:
+        self.f.attrs[key] = value
+
+    def append_refinement(self, rows: dict, analyses: int) -> None:
+        """Commit a batch of the hybrid's refinement (``refinement.append``)."""
+        refinement.append(self.f, rows, analyses)
+
+    def set_refined(self, design, objective, constraints, feasible) -> None:
+        refinement.set_refined(self.f, design, objective, constraints, feasible)
+
+    def set_analyses(self, analyses: int) -> None:
+        """The root attribute ``analyses``: the run's analyses over every phase."""
+        refinement.set_count(self.f, "analyses", analyses)
+
+    def _set_text(self, key: str, value: str) -> None:
+        """Overwrite the text attribute ``key`` in place (a new one through ``attrs``,
+        which deletes and writes it again: several times the metadata work)."""
+        name = key.encode()
+        if h5py.h5a.exists(self.f.id, name):
+            attr = h5py.h5a.open(self.f.id, name)
+            ftype = attr.get_type()
+            if isinstance(ftype, h5py.h5t.TypeStringID) and ftype.is_variable_str():
+                attr.write(np.array(value, dtype=h5py.string_dtype()))
+                return
+        self.f.attrs[key] = value
+
+    def check_in_place(self) -> None:
+        """Raise unless the log's path still names this file (not deleted, not replaced
+        by another run's ``--overwrite``): the generations written since would be lost."""
+        if _file_identity(self.path) != self._identity:
+            raise RunLogError(
+                f"{self.path}: the run log was deleted or replaced by another process while "
+                "this run wrote it; what this run wrote since is lost"
+            )
+
+    def heartbeat(self) -> None:
+        """Touch the file (a writer on another host is alive while it changes), after
+        ``check_in_place``."""
+        self.check_in_place()
+        try:
+            os.utime(self.path)
+        except OSError:  # read-only now: the next write says so
+            pass
+
+    def close(self) -> None:
+        """Cut every dataset to the committed generations and close the file (then raise
+        if its path no longer names it)."""
+        if self.f.id.valid:
+            try:
+                for rows in [*self._pop_rows, self._timing_rows]:
+                    for r in rows.values():
+                        r.trim(self.generations)
+                if self._sums is not None:
+                    self._sums.trim(self.generations)
+                refinement.trim(self.f)
+            finally:
+                self._marker = None
+                self.f.close()
+                self._lock.release()
+            self.check_in_place()
+
+
+def _file_identity(path) -> tuple[int, int] | None:
+    """The device and inode that ``path`` names, None if it names nothing."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def new_sibling(path: Path, suffix: str) -> str:
+    """A new empty file ``.NAME.XXXXXXXX<suffix>`` beside ``path``, with the permissions a
+    file made there gets (the umask's, where ``mkstemp`` would give 0600)."""
+    while True:
+        # the log's name cut short, so that a long one (up to 255 bytes) still leaves room
+        name = os.path.join(path.parent, f".{path.name[:32]}.{secrets.token_hex(4)}{suffix}")
+        try:
+            os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return name
+        except FileExistsError:
+            continue
+
+
+def put_in_place(tmp: str, final: Path, overwrite: bool) -> None:
+    """Rename the made log ``tmp`` to ``final``: with ``overwrite`` over it, with its
+    permissions; else only if ``final`` does not exist (a hard link, which fails if it
+    does, then the name dropped)."""
+    if overwrite:
+        try:  # the replaced log's permissions (a group's shared log stays the group's)
+            os.chmod(tmp, stat.S_IMODE(os.stat(final).st_mode))
+        except OSError:  # none there: the umask's
+            pass
+        os.replace(tmp, final)
+        return
+    try:
+        os.link(tmp, final)
+    except FileExistsError:
+        raise _exists(final) from None
+    except OSError:  # a file system without hard links: check, then rename
+        if final.exists():
+            raise _exists(final) from None
+        os.replace(tmp, final)
+        return
+    os.unlink(tmp)
+
+
+def _exists(path) -> LogInUse:
+    return LogInUse(
+        f"{path}: the run log exists: another run made it first (that run goes on); this "
+        "one did not start"
+    )
