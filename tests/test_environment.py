@@ -118,7 +118,7 @@ def test_the_writer_child_runs_the_copy_of_distga_that_started_it(tmp_path):
     shutil.copytree(
         REPO / "distga", copy / "distga", ignore=shutil.ignore_patterns("*.nbi", "*.nbc")
     )
-    with open(copy / "distga" / "runlog" / "service.py", "a") as fh:  # this copy's mark
+    with open(copy / "distga" / "runlog" / "child.py", "a") as fh:  # this copy's mark
         fh.write("\n\ndef writer_identity():\n    return 'the-copy:1'\n")
     code = textwrap.dedent(
         f"""
@@ -323,7 +323,7 @@ def test_a_log_that_a_writer_on_another_host_keeps_changing_is_left_alone(
 
 @pytest.mark.slow
 def test_a_waiting_writer_touches_its_log(tmp_path):
-    from distga.runlog.service import HEARTBEAT_SECONDS
+    from distga.runlog.child import HEARTBEAT_SECONDS
 
     out = tmp_path / "beat.h5"
     w = WriterProcess().create(out, {"job": "x"}, n_ranks=1, **{**MANY, "n_islands": 1})

@@ -81,24 +81,24 @@ def chunk_rows(tail: tuple, dtype, compressed: bool = False, islands: int = 1) -
     return max(1, min(CHUNK_ROWS, CHUNK_BYTES // islands // max(row, 1)))
 
 
-# the order of a population row's fields on their way to the writer process: the 8-byte fields,
-# then the 1-byte ones, then the RNG state, so that every field is aligned
-PACKED_ORDER = (
-    "designs",
-    "fitness",
-    "objective",
-    "constraints",
-    "peaks",
-    "new_analyses",
-    "cache_hits",
-    "best_index",
-    "best_share",
-    "wall_time",
-    "diverged",
-    "genomes",
-    "rng_state",
-)
-assert sorted(PACKED_ORDER) == sorted(PER_GENERATION)
+# how a population row's fields travel to the writer process, in this order, so that
+# every field is aligned: the 8-byte arrays, the numbers (one a generation), the 1-byte
+# arrays, then the RNG state
+KINDS = ("wide", "scalar", "narrow", "rng")
+
+
+def field_kind(name: str) -> str:
+    """The kind (``KINDS``) of the per-generation dataset ``name``."""
+    key, dtype, _ = PER_GENERATION[name]
+    if name == "rng_state":
+        return "rng"
+    if not key:
+        return "scalar"
+    return "wide" if np.dtype(dtype).itemsize == 8 else "narrow"
+
+
+# the order of a population row's fields on their way to the writer process
+PACKED_ORDER = tuple(sorted(PER_GENERATION, key=lambda name: KINDS.index(field_kind(name))))
 
 
 # a PCG64 state as the run's process sends it: the tag, then state and increment (128-bit,

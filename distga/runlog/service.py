@@ -16,70 +16,62 @@ feeds it:
   ``failed`` (unless an ending status was already set), closes it and says so
   on standard error. The file is clean, readable and can be resumed.
 
-Messages are length-prefixed frames of records, each a code and a length: a
-population row (its fields' buffers in ``layout.PACKED_ORDER``), a timing row, the best design as
-its index in a row, a commit, or a pickled ``(op, args, kwargs)`` for the rest;
-the child answers each frame with ``ok``, a pickled traceback, or a pickled
-``LogInUse`` (another run took the log first: raised as it is, one line). Writes are queued
-and go with the next ``commit`` as one frame (one pipe write a generation).
-``WriterProcess`` goes on while the child is behind by at most ``LAG`` frames, none
-sent more than ``LAG_SECONDS`` ago, and waits beyond that; a child that fell behind
-(fast generations, a late wake-up) writes the frames waiting for it together, with
-one commit. A rank 0 that dies loses nothing it sent (the child reads its input to
-the end); only if the child dies with it are the generations of those last frames
-lost. The first error in the child is kept and returned at the next answered
-call, where it is raised as ``RunLogError`` with the child's traceback; later
+This module is rank 0's side (``WriterProcess``); ``child`` is the child's and ``wire``
+the messages between them. A ``LogInUse`` answer (another run took the log first) is
+raised as it is, one line. Writes are queued and go with the next ``commit`` as one
+frame (one pipe write a generation). ``WriterProcess`` goes on while the child is behind
+by at most ``LAG`` frames, none sent more than ``LAG_SECONDS`` ago, and waits beyond
+that; a child that fell behind (fast generations, a late wake-up) writes the frames
+waiting for it together, with one commit. A rank 0 that dies loses nothing it sent (the
+child reads its input to the end); only if the child dies with it are the generations of
+those last frames lost. The first error in the child is kept and returned at the next
+answered call, where it is raised as ``RunLogError`` with the child's traceback; later
 writes are skipped.
 """
 
 from __future__ import annotations
 
 import atexit
-import functools
 import os
 import pickle
-import select
-import signal
 import socket
-import struct
 import subprocess
 import sys
 import time
-import traceback
 from collections import deque
-from types import SimpleNamespace
 
 import numpy as np
 
-from .layout import PACKED_ORDER, RNG_BYTES, LogInUse, RunLogError, disk_full, no_space
-
-_FRAME = struct.Struct("<Q")  # a message's length
-_RECORD = struct.Struct("<BQ")  # an operation's code and its body's length
-# the fixed fields that open a record's body, and the record's head with them
-_ROW_BODY = struct.Struct("<qq")  # a population row: island, row
-_BEST_BODY = struct.Struct("<qqq?")  # island, index in the row, generation, feasible
-_COMMIT_BODY = struct.Struct("<q")  # generations
-_ROW, _BEST, _COMMIT = (
-    struct.Struct(_RECORD.format + body.format[1:])
-    for body in (_ROW_BODY, _BEST_BODY, _COMMIT_BODY)
+from .child import POSTMORTEM_SECONDS
+from .layout import RNG_BYTES, RunLogError
+from .wire import (
+    BEST,
+    BEST_BODY,
+    BEST_ROW,
+    COMMIT,
+    COMMIT_BODY,
+    COMMIT_ROW,
+    FRAME,
+    NARROW_ARRAYS,
+    OK,
+    PICKLED,
+    PIPE_BYTES,
+    POPULATION,
+    RECORD,
+    ROW,
+    ROW_BODY,
+    ROW_SCALAR_KEYS,
+    ROW_SCALARS,
+    ROW_TAIL,
+    TIMING,
+    WIDE_ARRAYS,
+    readable,
+    timing_row,
+    widen,
+    write_buffers,
 )
-PICKLED, POPULATION, TIMING, COMMIT, BEST = range(5)
-# a population row's fields in ``PACKED_ORDER``: the float64 arrays, five scalars
-# (three int64, two float64), the uint8 arrays (diverged as 0 or 1, genomes), the RNG state
-_WIDE_ARRAYS = PACKED_ORDER[:5]
-_ROW_SCALAR_KEYS = PACKED_ORDER[5:10]
-_ROW_SCALARS = struct.Struct("<qqqdd")
-_NARROW_ARRAYS = PACKED_ORDER[10:12]
-_ROW_TAIL = _ROW_SCALARS.size + RNG_BYTES
-_F8 = np.dtype(np.float64)
-assert PACKED_ORDER[12:] == ("rng_state",)
-_OK = b"ok"  # the answer to a message that went well; otherwise the pickled traceback
-_IGNORED = ("SIGINT", "SIGTERM", "SIGUSR1", "SIGUSR2", "SIGHUP")
+
 NICENESS = 5  # the writer yields the cores to busy ranks; it needs about 2 % of one
-POSTMORTEM_SECONDS = 30  # the child's limit for closing a file whose feeder died
-# a writer touches its log this often, so that a process on another host (which cannot
-# look the writer up) sees the run alive: the log changes (``changed_at``)
-HEARTBEAT_SECONDS = 5.0
 STALE_SECONDS = 15.0  # a running log unchanged this long has no live writer anywhere
 # rank 0 goes on while the writer is behind by at most LAG messages, none of them sent
 # more than LAG_SECONDS ago; beyond that it waits (a run whose processes are all killed
@@ -90,111 +82,7 @@ LAG_SECONDS = 0.1
 # a SIGTERM to a run whose writer froze still ends it within a scheduler's grace
 STOP_GRACE_SECONDS = 4.0
 WATCH_SECONDS = 0.1  # how often a watched wait looks at the stop request
-BATCH_FRAMES = 16  # at most this many waiting messages go with one commit
-PIPE_BYTES = 1 << 20  # the pipe to the child (Linux's default limit for a user)
-# the records that only add rows to the generation being committed
-_ROW_OPS = (
-    "append_population_packed",
-    "set_best_from_row",
-    "append_timing",
-    "append_migration_rng",
-    "append_migrations",
-)
-
-
-@functools.lru_cache(maxsize=16)
-def _timing_row(n_ranks: int) -> struct.Struct:
-    """A timing record's body: row and master overhead, then busy, comm and idle
-    seconds (float64) and designs (int64) of each rank."""
-    return struct.Struct(f"<{2 + 3 * n_ranks}d{n_ranks}q")
-
-
-def _widen(fd: int) -> None:
-    """Let the pipe hold ``PIPE_BYTES`` (Linux; elsewhere, or if refused, it keeps its
-    size): ``LAG`` generations then fit in it, so a write waits only for the lag rule,
-    never for a full pipe (the default 64 KiB holds three rows of the paper job)."""
-    try:
-        import fcntl
-
-        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
-    except (ImportError, AttributeError, OSError):
-        pass
-
-
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        view = view[os.write(fd, view) :]
-
-
-def _write_buffers(fd: int, buffers: list, size: int) -> None:
-    """Write the buffers in order with one system call where the pipe takes them all."""
-    done = os.writev(fd, buffers) if len(buffers) <= 256 else 0
-    if done < size:  # a partial write: send the rest in order
-        rest = b"".join(memoryview(b).cast("B") for b in buffers)[done:]
-        _write_all(fd, rest)
-
-
-def _read_exact(fd: int, n: int) -> bytes | None:
-    """``n`` bytes, or None at end of input (a message cut short counts as none)."""
-    parts, left = [], n
-    while left:
-        chunk = os.read(fd, min(left, 1 << 20))
-        if not chunk:
-            return None
-        parts.append(chunk)
-        left -= len(chunk)
-    return b"".join(parts)
-
-
-def _read_frame(fd: int) -> bytes | None:
-    head = _read_exact(fd, _FRAME.size)
-    if head is None:
-        return None
-    return _read_exact(fd, _FRAME.unpack(head)[0])
-
-
-def _records(frame: bytes):
-    """The ``(code, body)`` records of a message."""
-    view, at = memoryview(frame), 0
-    while at < len(frame):
-        code, n = _RECORD.unpack_from(frame, at)
-        at += _RECORD.size
-        yield code, view[at : at + n]
-        at += n
-
-
-def batch() -> None:
-    """Run this process under ``SCHED_BATCH``: woken by a message, it never preempts the
-    process that sent it, but waits for a free core or the next scheduler tick.
-
-    A normal process woken from a long sleep is often run at once on the waker's own
-    core, which then waits out the child's HDF5 writes inside its pipe write (0.4-1.2
-    ms a generation measured here, with the other core idle).
-    """
-    try:
-        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-    except (AttributeError, OSError):  # not Linux: keep the policy
-        pass
-
-
-def unbind() -> None:
-    """Let this process run on any core it may use, not only its parent's.
-
-    An MPI launcher (Open MPI by default, srun, a site's binding policy) binds each
-    rank to a core, and a child inherits the binding: the writer would then take
-    rank 0's own core. The kernel cuts the mask down to the cores the job may use
-    (its cpuset), and the lower priority keeps the writer out of the ranks' way.
-    """
-    try:
-        os.sched_setaffinity(0, range(os.cpu_count() or 1))
-    except (AttributeError, OSError):  # not Linux, or no such core allowed: keep the mask
-        pass
-
-
-def writer_identity() -> str:
-    """``host:pid`` of this writer process (root attribute ``writer`` of the log)."""
-    return f"{socket.gethostname()}:{os.getpid()}"
+_F8 = np.dtype(np.float64)
 
 
 def changed_at(path) -> float | None:
@@ -328,7 +216,7 @@ class WriterProcess:
     def __init__(self) -> None:
         _reap()
         to_child, self._out = (_above_stdio(fd) for fd in os.pipe())
-        _widen(self._out)
+        widen(self._out, PIPE_BYTES)  # LAG generations fit: a write waits for the lag rule only
         self._in, from_child = (_above_stdio(fd) for fd in os.pipe())
         # a byte on this pipe: a signal asked the run to stop (``note_stop``)
         stop_child, self._stop = (_above_stdio(fd) for fd in os.pipe())
@@ -379,7 +267,7 @@ class WriterProcess:
     def _call(self, op: str, *args, reply: bool = False, **kwargs) -> None:
         """Queue ``RunWriter.op(*args, **kwargs)``; an answered call sends the queue."""
         body = pickle.dumps((op, args, kwargs), pickle.HIGHEST_PROTOCOL)
-        self._queue_head(_RECORD.pack(PICKLED, len(body)), body, size=len(body))
+        self._queue_head(RECORD.pack(PICKLED, len(body)), body, size=len(body))
         if reply:
             self._flush()
 
@@ -388,7 +276,7 @@ class WriterProcess:
         buffers, size = self._queue, self._queued
         self._queue, self._queued = [], 0
         try:
-            _write_buffers(self._out, [_FRAME.pack(size), *buffers], _FRAME.size + size)
+            write_buffers(self._out, [FRAME.pack(size), *buffers], FRAME.size + size)
         except BrokenPipeError:
             self._dead()
         self._waiting += 1
@@ -398,18 +286,18 @@ class WriterProcess:
         """Read answers until at most ``keep`` are outstanding; raise the child's error."""
         while self._waiting > keep:
             while (
-                len(self._inbox) < _FRAME.size
-                or len(self._inbox) < _FRAME.size + (_FRAME.unpack_from(self._inbox)[0])
+                len(self._inbox) < FRAME.size
+                or len(self._inbox) < FRAME.size + (FRAME.unpack_from(self._inbox)[0])
             ):
                 chunk = self._receive()  # usually every pending answer at once
                 if not chunk:
                     self._dead()
                 self._inbox += chunk
-            n = _FRAME.size + _FRAME.unpack_from(self._inbox)[0]
-            answer, self._inbox = bytes(self._inbox[_FRAME.size : n]), self._inbox[n:]
+            n = FRAME.size + FRAME.unpack_from(self._inbox)[0]
+            answer, self._inbox = bytes(self._inbox[FRAME.size : n]), self._inbox[n:]
             self._waiting -= 1
             self._sent.popleft()
-            if answer != _OK:
+            if answer != OK:
                 failure = pickle.loads(answer)
                 if isinstance(failure, RunLogError):  # one line: a full device, a log in use
                     raise failure
@@ -429,7 +317,7 @@ class WriterProcess:
         if self.stall_seconds is not None:
             since = self._sent[0] if self._sent else time.perf_counter()
             stop_at = None
-            while not _readable(self._in, WATCH_SECONDS):
+            while not readable(self._in, WATCH_SECONDS):
                 now = time.perf_counter()
                 if stop_at is None and self.stop_requested():
                     stop_at = now
@@ -485,15 +373,15 @@ class WriterProcess:
         ``PACKED_ORDER``: the 8-byte fields first, so every field in the record is
         aligned; the child checks the size against its datasets' shapes.
         """
-        body, size = [], _ROW_TAIL
-        for k in _WIDE_ARRAYS:
+        body, size = [], ROW_TAIL
+        for k in WIDE_ARRAYS:
             a = data[k]
             if type(a) is not np.ndarray or a.dtype != _F8 or not a.flags.c_contiguous:
                 a = np.ascontiguousarray(a, dtype=_F8)
             body.append(a)
             size += a.nbytes
-        body.append(_ROW_SCALARS.pack(*[data[k] for k in _ROW_SCALAR_KEYS]))
-        for k in _NARROW_ARRAYS:
+        body.append(ROW_SCALARS.pack(*[data[k] for k in ROW_SCALAR_KEYS]))
+        for k in NARROW_ARRAYS:
             a = np.ascontiguousarray(data[k])
             a = a.view(np.uint8) if a.dtype == np.bool_ else a.astype(np.uint8, copy=False)
             body.append(a)
@@ -502,13 +390,13 @@ class WriterProcess:
         if len(state) > RNG_BYTES:
             raise RunLogError(f"rng_state: {len(state)} bytes, more than the {RNG_BYTES} it holds")
         body.append(state.ljust(RNG_BYTES, b"\0"))
-        n = _ROW_BODY.size + size
-        self._queue_head(_ROW.pack(POPULATION, n, island, row), *body, size=size)
+        n = ROW_BODY.size + size
+        self._queue_head(ROW.pack(POPULATION, n, island, row), *body, size=size)
 
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
         """Queue a timing row (``RankTiming``: busy, comm, idle, designs a rank)."""
         n_ranks = len(timing.busy)
-        body = _timing_row(n_ranks).pack(
+        body = timing_row(n_ranks).pack(
             row,
             master_overhead,
             *timing.busy.tolist(),
@@ -516,7 +404,7 @@ class WriterProcess:
             *timing.idle.tolist(),
             *timing.designs.tolist(),
         )
-        self._queue_head(_RECORD.pack(TIMING, len(body)), body, size=len(body))
+        self._queue_head(RECORD.pack(TIMING, len(body)), body, size=len(body))
 
     def append_migration_rng(self, row: int, state: bytes) -> None:
         self._call("append_migration_rng", row, state)
@@ -527,8 +415,8 @@ class WriterProcess:
 
     def set_best_from_row(self, island: int, index: int, generation: int, feasible: bool) -> None:
         """The best design: design ``index`` of the row last queued for ``island``."""
-        n = _BEST_BODY.size
-        self._queue_head(_BEST.pack(BEST, n, island, index, generation, feasible), size=0)
+        n = BEST_BODY.size
+        self._queue_head(BEST_ROW.pack(BEST, n, island, index, generation, feasible), size=0)
 
     def set_attr(self, key: str, value) -> None:
         self._call("set_attr", key, value)
@@ -555,7 +443,7 @@ class WriterProcess:
         ``last``: the run's final generation, which goes with the status and the close
         that follow it (one message, one wake-up of the writer, instead of two).
         """
-        self._queue_head(_COMMIT.pack(COMMIT, _COMMIT_BODY.size, generations), size=0)
+        self._queue_head(COMMIT_ROW.pack(COMMIT, COMMIT_BODY.size, generations), size=0)
         if last:
             return
         self._flush()
@@ -627,213 +515,3 @@ class WriterProcess:
                 raise error
         finally:
             self._let_go()  # the file is closed
-
-
-def _decode(code: int, body: memoryview) -> tuple:
-    """A record as ``(op, args, kwargs)`` of a ``RunWriter`` method."""
-    if code == PICKLED:
-        return pickle.loads(body)
-    if code == POPULATION:
-        island, row = _ROW_BODY.unpack_from(body)
-        return "append_population_packed", (island, row, body[_ROW_BODY.size :]), {}
-    if code == BEST:
-        return "set_best_from_row", _BEST_BODY.unpack_from(body), {}
-    if code == TIMING:
-        n = (len(body) - 16) // 32  # row and overhead, then busy, comm, idle and designs
-        f = np.frombuffer(body, np.float64, count=2 + 3 * n)
-        designs = np.frombuffer(body, np.int64, count=n, offset=8 * (2 + 3 * n))
-        timing = SimpleNamespace(busy=f[2 : 2 + n], comm=f[2 + n : 2 + 2 * n], idle=f[2 + 2 * n :])
-        timing.designs = designs
-        return "append_timing", (int(f[0]), timing, float(f[1])), {}
-    if code == COMMIT:
-        return "commit", _COMMIT_BODY.unpack_from(body), {}
-    raise RunLogError(f"unknown record {code} from the run's process")
-
-
-def _readable(fd: int, seconds: float = 0.0) -> bool:
-    """Whether ``fd`` has input waiting (or its end), waiting up to ``seconds`` for it
-    (``poll``, which takes any descriptor number, where ``select`` stops at 1024)."""
-    poller = select.poll()
-    poller.register(fd, select.POLLIN)
-    return bool(poller.poll(max(0, int(seconds * 1000))))
-
-
-def _failure(exc: BaseException, op: str, args: tuple, writer):
-    """The child's answer to a failed ``op``: its traceback; the error itself where it is
-    another run's log (``LogInUse``), and for a full device the one-line ``DiskFull`` (a
-    40-line HDF5 traceback says less)."""
-    if isinstance(exc, LogInUse):
-        return exc
-    if not no_space(exc):
-        return traceback.format_exc()
-    if op == "create":
-        return disk_full(args[0], "to create the run log (nothing was left behind)")
-    path = writer.path if writer is not None else args[0] if op == "reopen" else "run log"
-    return disk_full(
-        path,
-        "to write the run log; it keeps its committed generations: free some space and resume it",
-    )
-
-
-def _quiet_when_full(unraisable) -> None:
-    """``sys.unraisablehook`` of the child: h5py's objects freed after a full device each
-    fail to write their metadata (dozens of tracebacks on standard error); the failure
-    itself has been answered in one line. Anything else goes to the default hook."""
-    if unraisable.exc_value is not None and no_space(unraisable.exc_value):
-        return
-    sys.__unraisablehook__(unraisable)
-
-
-def _quiet_hook(kind, value, tb) -> None:
-    """``sys.excepthook`` of the child: Cython prints the same freed objects' errors
-    through it first (``_quiet_when_full``)."""
-    if not no_space(value):
-        sys.__excepthook__(kind, value, tb)
-
-
-def _stop_noted(stopfd: int) -> bool:
-    """Whether rank 0 wrote its byte on the stop pipe (an end of file: it did not)."""
-    os.set_blocking(stopfd, False)
-    try:
-        return os.read(stopfd, 1) == b"s"
-    except OSError:  # nothing there, and a writer end still open somewhere
-        return False
-
-
-def _ended_status(stopfd: int | None) -> tuple[str, str]:
-    """The status of a log whose run's process died before it closed it: interrupted if
-    a signal had asked the run to stop (``WriterProcess.note_stop``), else failed."""
-    if stopfd is not None and _stop_noted(stopfd):
-        return "interrupted", (
-            "signal; the run's process ended before it closed the log (killed while it "
-            "stopped: Open MPI's launcher kills the ranks shortly after its SIGTERM)"
-        )
-    return "failed", "the run's process ended without closing the log (killed?)"
-
-
-def _serve(rfd: int, wfd: int, stopfd: int | None = None) -> int:
-    """The child's loop: apply each message's records, answer each message."""
-    from .writer import RunWriter
-
-    sys.unraisablehook = _quiet_when_full
-    sys.excepthook = _quiet_hook
-
-    for name in _IGNORED:
-        signal.signal(getattr(signal, name), signal.SIG_IGN)
-    # the parent lowered this process's priority (NICENESS) as it started it: the log
-    # can wait a little; the ranks' analyses should not
-    batch()
-    unbind()
-    writer = None
-    error = None  # the first failure's traceback, until it is answered
-    failed = False  # after a failure only set_status and close are still tried
-    status = "running"
-    ended = False  # the feeding process died without closing
-    answering = True  # until rank 0 is found gone
-    beat_at = time.monotonic() + HEARTBEAT_SECONDS
-    while not ended:
-        # between messages and while they come, on time: the log is seen alive from other
-        # hosts, and a log deleted or replaced meanwhile is found within the period
-        while writer is not None and not failed:
-            left = beat_at - time.monotonic()
-            if left > 0 and _readable(rfd, left):
-                break
-            if left <= 0:
-                beat_at = time.monotonic() + HEARTBEAT_SECONDS
-                try:
-                    writer.heartbeat()
-                except BaseException:
-                    error, failed = traceback.format_exc(), True
-        frame = _read_frame(rfd)
-        if frame is None:
-            break
-        # the messages already waiting go together, with one commit (one pair of
-        # flushes) for their generations: a writer that fell behind catches up
-        frames = [frame]
-        while len(frames) < BATCH_FRAMES and _readable(rfd):
-            frame = _read_frame(rfd)
-            if frame is None:
-                ended = True
-                break
-            frames.append(frame)
-        commit = None  # the last generation committed in these messages, not yet made
-        answers = []
-        for frame in frames:
-            ops = [_decode(code, body) for code, body in _records(frame)]
-            for i, (op, args, kwargs) in enumerate(ops):
-                if failed and (writer is None or op not in ("set_status", "close")):
-                    continue
-                # a status right before the close: the last commit goes with both
-                closing = op == "set_status" and i + 1 < len(ops) and ops[i + 1][0] == "close"
-                try:
-                    if op == "commit":
-                        commit = args[0]
-                        continue
-                    if commit is not None and op not in _ROW_OPS and not closing:
-                        w, commit = commit, None
-                        writer.commit(w)
-                    if op == "create":
-                        path, attrs = args
-                        writer = RunWriter(path, {**attrs, "writer": writer_identity()}, **kwargs)
-                    elif op == "reopen":
-                        path, attrs, n_ranks = args
-                        attrs = {**attrs, "writer": writer_identity()}
-                        writer = RunWriter.reopen(path, attrs=attrs, n_ranks=n_ranks)
-                    elif op == "set_status":
-                        status = args[0]
-                        if closing:
-                            w, writer, last = writer, None, commit
-                            commit = None
-                            w.finish(last, *args)
-                        else:
-                            writer.set_status(*args)
-                    elif op == "close":
-                        if writer is not None:
-                            w, writer = writer, None
-                            w.close()
-                    else:
-                        getattr(writer, op)(*args, **kwargs)
-                except BaseException as exc:
-                    if not failed:
-                        error, failed = _failure(exc, op, args, writer), True
-                    if commit is not None and writer is not None:  # keep what was complete
-                        w, commit = commit, None
-                        try:
-                            writer.commit(w)
-                        except BaseException:
-                            pass
-            answers.append(_OK if error is None else pickle.dumps(error))
-            error = None  # each failure is raised once, at the first answer after it
-            if ops and ops[-1][0] == "close":
-                ended = True
-        if commit is not None and writer is not None:
-            try:
-                writer.commit(commit)
-            except BaseException as exc:
-                failed = True
-                answers[-1] = pickle.dumps(_failure(exc, "commit", (), writer))
-        if answering:
-            try:
-                _write_all(wfd, b"".join(_FRAME.pack(len(a)) + a for a in answers))
-            except BrokenPipeError:  # rank 0 died: read its input to the end, then close
-                answering = False
-        if writer is None and ended:
-            return 0
-    if writer is None:
-        return 0
-    signal.alarm(POSTMORTEM_SECONDS)
-    committed = writer.generations
-    try:
-        if status == "running":
-            status, reason = _ended_status(stopfd)
-            writer.set_status(status, reason)
-    finally:
-        writer.close()
-    print(
-        f"distga: {writer.path}: the run's process ended unexpectedly; the log is closed "
-        f"with status {status} after {committed} committed generation(s) "
-        f"at {time.strftime('%H:%M:%S')}",
-        file=sys.stderr,
-        flush=True,
-    )
-    return 0
