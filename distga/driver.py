@@ -71,12 +71,12 @@ class RunResult:
     names: tuple[str, ...] = field(default_factory=tuple)
 
 
-def _rng_json(rng: np.random.Generator) -> bytes:
+def rng_json(rng: np.random.Generator) -> bytes:
     """The generator's state as the JSON text of ``bit_generator.state``."""
     return rng_state_text(pack_rng_state(rng.bit_generator.state))
 
 
-def _progress_line(gen: Generation, new: int, hits: int, seconds: float) -> str:
+def progress_line(gen: Generation, new: int, hits: int, seconds: float) -> str:
     e = gen.evaluation
     b = gen.best_index
     feas = "yes" if e.feasible[b] else "no "
@@ -255,12 +255,12 @@ class Runner:
                 return self._result(status, last.stop_reason, last.generation, 0.0)
             repair(self.out)
             ev = self.evaluator
-            writer.reopen(self.out, _resumed_attrs(ev.n_ranks, ev.library), ev.n_ranks)
+            writer.reopen(self.out, resumed_attrs(ev.n_ranks, ev.library), ev.n_ranks)
             if last.stop_reason is not None and self.stage is None:  # finished, not marked
-                writer.set_status(_status_of(last.stop_reason), last.stop_reason)
+                writer.set_status(status_of(last.stop_reason), last.stop_reason)
                 writer.close()
                 return self._result(
-                    _status_of(last.stop_reason), last.stop_reason, last.generation, 0.0
+                    status_of(last.stop_reason), last.stop_reason, last.generation, 0.0
                 )
         else:
             self.prefill_cache()
@@ -298,7 +298,7 @@ class Runner:
                 self._record(writer, gen, rng, seconds, timing, overhead)
                 if not self.quiet:
                     self.print(
-                        _progress_line(gen, self.cached.last_new, self.cached.last_hits, seconds)
+                        progress_line(gen, self.cached.last_new, self.cached.last_hits, seconds)
                     )
                 if gen.stop_reason is None and self.stop_requested():
                     status, reason = "interrupted", "signal"
@@ -307,7 +307,7 @@ class Runner:
             else:
                 if self.stage is not None:
                     self._refine(writer, gen)
-                status, reason = _status_of(gen.stop_reason), gen.stop_reason
+                status, reason = status_of(gen.stop_reason), gen.stop_reason
         except Interrupted:
             status, reason = "interrupted", "signal (generation in flight dropped)"
         except KeyboardInterrupt:
@@ -418,7 +418,7 @@ def with_writer(body: Callable[[WriterProcess], RunResult], stop=None) -> RunRes
     return result
 
 
-def _resumed_attrs(n_ranks: int, library: str) -> dict:
+def resumed_attrs(n_ranks: int, library: str) -> dict:
     """The root attributes a resumed run sets: the ranks and the MPI it goes on with."""
     return {"n_ranks": n_ranks, "mpi_library": library}
 
@@ -589,7 +589,7 @@ def failure_reason(exc: BaseException, limit: int = 500) -> str:
     return text
 
 
-def _status_of(stop_reason: str) -> str:
+def status_of(stop_reason: str) -> str:
     return {
         "converged": "converged",
         "target_reached": "target_reached",

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from distga.driver import _rng_json
+from distga.driver import rng_json
 from distga.ga import Encoding, FitnessConfig, GAConfig, penalised_fitness
 from distga.ga.engine import assess, breed
 from distga.ga.operators import (
@@ -107,5 +107,5 @@ def test_rng_state_json_is_json_dumps_of_the_state():
     for bg in (np.random.PCG64(3), np.random.PCG64DXSM(3)):
         rng = np.random.Generator(bg)
         rng.integers(0, 9, 5)
-        assert _rng_json(rng) == json.dumps(rng.bit_generator.state).encode()
-        assert json.loads(_rng_json(rng)) == rng.bit_generator.state
+        assert rng_json(rng) == json.dumps(rng.bit_generator.state).encode()
+        assert json.loads(rng_json(rng)) == rng.bit_generator.state

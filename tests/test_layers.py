@@ -109,3 +109,40 @@ def test_driver_and_cli_reach_mpi_only_through_the_parallel_layer():
         names = _imports(PKG / name)
         assert not any(n.startswith("mpi4py") for n in names), name
     assert "distga.parallel" in _imports(PKG / "cli.py")
+
+
+def _private_imports_across_packages(path: Path) -> list[str]:
+    """``from M import _name`` where M belongs to another package than the module's own (a
+    package may share its private modules and names among its own modules)."""
+    parts = path.relative_to(PKG.parent).parts[:-1]
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not isinstance(node, ast.ImportFrom):
+            continue
+        if node.level:
+            base = list(parts[: len(parts) - node.level + 1])
+            mod = ".".join(base + ([node.module] if node.module else []))
+        else:
+            mod = node.module or ""
+        # the package M is part of: M itself where it is a folder, else its parent
+        home = mod if (PKG.parent / mod.replace(".", "/")).is_dir() else mod.rpartition(".")[0]
+        for a in node.names:
+            if a.name.startswith("_") and not a.name.startswith("__") and home != ".".join(parts):
+                out.append(f"{mod}.{a.name}")
+    return out
+
+
+def test_no_private_name_is_imported_from_another_package(tmp_path, monkeypatch):
+    fake = tmp_path / "distga"
+    (fake / "sub").mkdir(parents=True)
+    (fake / "driver.py").write_text("")
+    (fake / "sub" / "mod.py").write_text(
+        "from ..driver import _hidden, shown\nfrom . import _kernels\nfrom .other import _own\n"
+    )
+    monkeypatch.setattr(__import__(__name__), "PKG", fake)
+    assert _private_imports_across_packages(fake / "sub" / "mod.py") == ["distga.driver._hidden"]
+    monkeypatch.undo()
+    found = {
+        str(f.relative_to(PKG)): _private_imports_across_packages(f) for f in PKG.rglob("*.py")
+    }
+    assert not any(found.values()), {k: v for k, v in found.items() if v}

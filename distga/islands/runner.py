@@ -34,16 +34,16 @@ from ..cache import CachedEvaluation, FitnessCache
 from ..config import Job
 from ..driver import (
     RunResult,
-    _progress_line,
-    _resumed_attrs,
-    _rng_json,
-    _status_of,
     failure_reason,
     has_generations,
     prefill,
+    progress_line,
     record_population,
     restore_population,
     restore_stage,
+    resumed_attrs,
+    rng_json,
+    status_of,
     summary_lines,
     versions,
     warm_up,
@@ -265,15 +265,15 @@ class IslandRunner:
             repair(self.out)
             r = self.router
             attrs = {
-                **_resumed_attrs(r.n_ranks, r.library),
+                **resumed_attrs(r.n_ranks, r.library),
                 "island_ranks": json.dumps(r.island_ranks),
             }
             writer.reopen(self.out, attrs, r.n_ranks)
             if self._stopping(done, g) and not self.stages:  # finished, not marked so
                 reason = run_stop_reason(done, self.isl["stop"])
-                writer.set_status(_status_of(reason), reason)
+                writer.set_status(status_of(reason), reason)
                 writer.close()
-                return self._result(_status_of(reason), reason, g, 0.0)
+                return self._result(status_of(reason), reason, g, 0.0)
         else:
             prefill(self.caches, self.job, self.warm_logs)
             self._create_log(writer, compile_seconds)
@@ -299,7 +299,7 @@ class IslandRunner:
                 if self.stages:
                     self._refine(writer, g)
                 reason = run_stop_reason(done, self.isl["stop"])
-                status = _status_of(reason)
+                status = status_of(reason)
             else:
                 status, reason = "interrupted", "signal"
         except Interrupted:
@@ -369,7 +369,7 @@ class IslandRunner:
         seconds = time.perf_counter() - t0
         for i, x in enumerate(gens):
             self._record(writer, i, x, rngs[i], seconds)
-        writer.append_migration_rng(g - 1, _rng_json(mig_rng))
+        writer.append_migration_rng(g - 1, rng_json(mig_rng))
         writer.append_migrations([(g, s, t, obj, gm) for s, t, gm, obj in records])
         writer.append_timing(g - 1, self.router.take_timing(), 0.0)
         writer.set_attr("island_stops", json.dumps(done))
@@ -377,7 +377,7 @@ class IslandRunner:
         if not self.quiet:
             b = max(range(self.k), key=lambda i: gens[i].fitness[gens[i].best_index])
             self.print(
-                _progress_line(
+                progress_line(
                     gens[b],
                     sum(c.last_new for c in self.cached),
                     sum(c.last_hits for c in self.cached),
