@@ -1,7 +1,9 @@
 """The HDF5 run log: one file a run, one row a generation, readable while written.
 
-Only this package imports h5py. ``layout`` gives the layout, ``writer`` the file-safety
-mechanism, ``reader`` the bulk reads and ``repair`` the mending of a killed log.
+Only this package imports h5py. ``layout`` gives the layout (``datasets`` makes it),
+``writer`` the file-safety mechanism, ``reader`` the bulk reads, ``repair`` the mending
+of a killed log; ``service`` runs the writer in a child process (``child``), fed through
+``wire``.
 """
 
 from .layout import (

@@ -9,6 +9,7 @@ import h5py
 
 from . import refinement
 from .checksums import CHECKSUMS
+from .files import new_sibling, put_in_place
 from .layout import (
     DiskFull,
     disk_full,
@@ -17,7 +18,6 @@ from .layout import (
 )
 from .lock import LogLock
 from .reader import RunReader
-from .writer import new_sibling, put_in_place
 
 
 def repair(path: str | os.PathLike) -> int:

@@ -22,79 +22,26 @@ bytes changed after they were written.
 from __future__ import annotations
 
 import os
-import secrets
-import stat
-import time
 import zlib
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from . import checksums, refinement
-from .checksums import CHECKSUMS, TIMING_ORDER
+from . import checksums, datasets, refinement
+from .checksums import CHECKSUMS
+from .datasets import Rows
+from .files import exists_error, file_identity, new_sibling, put_in_place
 from .layout import (
-    FORMAT,
-    FORMAT_VERSION,
     PACKED_ORDER,
     PER_GENERATION,
-    RANK_TIMING,
     RNG_BYTES,
     STATUSES,
-    LogInUse,
     RunLogError,
-    chunk_rows,
     in_use,
     rng_state_text,
 )
 from .lock import LogLock
-from .reader import read_rows
-
-
-class _Rows:
-    """Fast row writes to a dataset whose first axis is the generation (low-level h5py).
-
-    The extent grows in blocks of ``BLOCK`` rows (an extent change is a metadata
-    update, as costly as the write itself); rows past the commit marker are not
-    part of the run, and ``trim`` cuts the extent to the committed rows at close.
-    A row that is a whole unfiltered chunk is written as that chunk (no selection,
-    no chunk cache, so the commit's flush has nothing of it left to write); the
-    others go through a selection with the memory type made once.
-    """
-
-    BLOCK = 64
-    __slots__ = ("ds", "tail", "dtype", "mtype", "mspace", "fspace", "length", "zeros", "count")
-
-    def __init__(self, ds: h5py.Dataset) -> None:
-        self.ds = ds
-        self.tail = ds.shape[1:]
-        self.dtype = ds.dtype
-        self.mtype = h5py.h5t.py_create(self.dtype)
-        whole = ds.chunks == (1, *self.tail) and ds.id.get_create_plist().get_nfilters() == 0
-        self.mspace = None if whole else h5py.h5s.create_simple((1, *self.tail))
-        self.length = ds.shape[0]
-        self.fspace = ds.id.get_space()
-        self.zeros = (0,) * len(self.tail)
-        self.count = int(np.prod(self.tail, dtype=np.int64))
-
-    def put(self, row: int, value) -> None:
-        dsid = self.ds.id
-        if row >= self.length:
-            self.length = (row // self.BLOCK + 1) * self.BLOCK
-            dsid.set_extent((self.length, *self.tail))
-            self.fspace = dsid.get_space()
-        arr = np.ascontiguousarray(value, dtype=self.dtype).reshape((1, *self.tail))
-        if self.mspace is None:
-            dsid.write_direct_chunk((row, *self.zeros), arr)
-            return
-        self.fspace.select_hyperslab((row, *self.zeros), (1, *self.tail))
-        dsid.write(self.mspace, self.fspace, arr, mtype=self.mtype)
-
-    def trim(self, rows: int) -> None:
-        if self.length != rows:
-            self.ds.id.set_extent((rows, *self.tail))
-            self.length = rows
-            self.fspace = self.ds.id.get_space()
 
 
 class RunWriter:
@@ -127,7 +74,7 @@ class RunWriter:
         if self.path.exists() and not self.path.is_file():
             raise RunLogError(f"{self.path}: not a regular file (a folder, device, pipe or socket)")
         if not overwrite and self.path.exists():
-            raise _exists(self.path)
+            raise exists_error(self.path)
         # made complete under a temporary name, then put in place: a process killed while it
         # makes the datasets (about 1 s for 200 islands) leaves no half-made log behind
         final = Path(os.path.realpath(self.path))  # through a link, its target, as "w" did
@@ -153,7 +100,7 @@ class RunWriter:
                     refinement.create(self.f, phases, *shapes[3:6])
                 self._create(attrs, *shapes)
                 put_in_place(tmp, final, overwrite)
-                self._identity = _file_identity(final)
+                self._identity = file_identity(final)
             except BaseException:
                 try:
                     self.f.close()
@@ -198,136 +145,16 @@ class RunWriter:
         # meanwhile (another host's --resume) sees a run in progress
         self.set_status("running", flush=False)
         refinement.ensure_analyses(self.f)
-        self._fit_timing(n_ranks)
+        datasets.fit_timing(self.f, self.path, n_ranks)
         self._bind()
         self.f.swmr_mode = True
-        self._identity = _file_identity(self.path)
+        self._identity = file_identity(self.path)
 
-    def _create(
-        self, attrs, n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks
-    ):
-        f = self.f
-        f.attrs["format"] = FORMAT
-        f.attrs["format_version"] = FORMAT_VERSION
-        f.attrs["status"] = "running"
-        f.attrs["stop_reason"] = ""
-        f.attrs["generations"] = 0
-        f.attrs["n_islands"] = n_islands
-        f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        refinement.ensure_analyses(f)
-        for k, v in attrs.items():
-            f.attrs[k] = v
-        dims = {
-            "P": population,
-            "L": genome_length,
-            "V": n_var,
-            "M": n_constraints,
-            "K": n_peaks,
-            "": None,
-        }
-        for i in range(n_islands):
-            g = f.create_group(f"populations/{i}")
-            for name, (key, dtype, comp) in PER_GENERATION.items():
-                tail = tuple(dims[c] for c in key)
-                g.create_dataset(
-                    name,
-                    shape=(0, *tail),
-                    maxshape=(None, *tail),
-                    chunks=(chunk_rows(tail, dtype, comp is not None, n_islands), *tail),
-                    dtype=dtype,
-                    compression=comp,
-                )
-        t = f.create_group("timing")
-        for name in RANK_TIMING:
-            t.create_dataset(
-                name,
-                shape=(0, n_ranks),
-                maxshape=(None, n_ranks),
-                chunks=(chunk_rows((n_ranks,), np.float64), n_ranks),
-                dtype=np.int64 if name == "rank_designs" else np.float64,
-            )
-        for name, dtype in (("master_overhead", np.float64), ("n_ranks", np.int64)):
-            t.create_dataset(
-                name, shape=(0,), maxshape=(None,), chunks=(chunk_rows((), dtype),), dtype=dtype
-            )
-        b = f.create_group("best")
-        b.create_dataset("design", data=np.full(n_var, np.nan))
-        b.create_dataset("genome", data=np.zeros(genome_length, np.uint8))
-        b.create_dataset("constraints", data=np.full(n_constraints, np.nan))
-        b.create_dataset("peaks", data=np.full(n_peaks, np.nan))
-        for name, dtype in (
-            ("objective", np.float64),
-            ("fitness", np.float64),
-            ("generation", np.int64),
-            ("population", np.int64),
-            ("feasible", np.bool_),
-        ):
-            b.create_dataset(name, data=np.zeros((), dtype))
-        if n_islands > 1:  # the migrations' own random stream, for resuming island runs
-            f.create_dataset(
-                "migration_rng_state",
-                shape=(0,),
-                maxshape=(None,),
-                chunks=(64,),
-                dtype=f"S{RNG_BYTES}",
-            )
-        mig = np.dtype(
-            [
-                ("generation", np.int64),
-                ("source", np.int64),
-                ("target", np.int64),
-                ("objective", np.float64),
-                ("genome", np.uint8, (genome_length,)),
-            ]
-        )
-        f.create_dataset("migrations", shape=(0,), maxshape=(None,), chunks=(256,), dtype=mig)
-        k = checksums.width(n_islands)
-        f.create_dataset(
-            CHECKSUMS,
-            shape=(0, k),
-            maxshape=(None, k),
-            chunks=(chunk_rows((k,), np.uint32), k),
-            dtype=np.uint32,
-        )
+    def _create(self, attrs: dict, *shapes: int) -> None:
+        datasets.create(self.f, attrs, *shapes)
         self._bind()
-        f.flush()
-        f.swmr_mode = True
-
-    def _fit_timing(self, n_ranks: int | None) -> None:
-        """Make room in ``timing/`` for ``n_ranks`` ranks (before SWMR: new datasets)."""
-        t = self.f["timing"]
-        if "n_ranks" not in t:  # a log from before the per-generation rank count
-            before = int(self.f.attrs["n_ranks"])
-            rows = t["master_overhead"].shape[0]
-            t.create_dataset(
-                "n_ranks", data=np.full(rows, before, np.int64), maxshape=(None,), chunks=(1,)
-            )
-        width = t["rank_busy"].shape[1]
-        if n_ranks is None or n_ranks <= width:
-            return
-        fd = os.open(self.path, os.O_RDONLY)
-        try:
-            olds = {name: read_rows(t[name], t[name].shape[0], fd) for name in RANK_TIMING}
-        finally:
-            os.close(fd)
-        for name, old in olds.items():
-            del t[name]
-            new = np.zeros((old.shape[0], n_ranks), old.dtype)
-            new[:, :width] = old
-            # runs of rows: one chunk a row would be written one at a time (seconds for a
-            # long log); appends go through a selection, as fast
-            chunks = (chunk_rows((n_ranks,), old.dtype), n_ranks)
-            t.create_dataset(name, data=new, maxshape=(None, n_ranks), chunks=chunks)
-        self._sum_timing_again()
-
-    def _sum_timing_again(self) -> None:
-        """The timing rows' checksums, after their rows were widened with zeros."""
-        if CHECKSUMS not in self.f:
-            return
-        sums, t = self.f[CHECKSUMS], self.f["timing"]
-        n = min(sums.shape[0], t["rank_busy"].shape[0])
-        col = len(self.f["populations"])
-        sums[:n, col] = checksums.rows_crc([t[name] for name in TIMING_ORDER], n)
+        self.f.flush()
+        self.f.swmr_mode = True
 
     def _bind(self):
         f = self.f
@@ -335,10 +162,10 @@ class RunWriter:
         self.timing = f["timing"]
         self.best = f["best"]
         self.migrations = f["migrations"]
-        self._pop_rows = [{name: _Rows(g[name]) for name in PER_GENERATION} for g in self.pops]
-        self._timing_rows = {name: _Rows(ds) for name, ds in self.timing.items()}
+        self._pop_rows = [{name: Rows(g[name]) for name in PER_GENERATION} for g in self.pops]
+        self._timing_rows = {name: Rows(ds) for name, ds in self.timing.items()}
         if "migration_rng_state" in f:
-            self._timing_rows["migration_rng_state"] = _Rows(f["migration_rng_state"])
+            self._timing_rows["migration_rng_state"] = Rows(f["migration_rng_state"])
         self._best = {name: (ds, h5py.h5t.py_create(ds.dtype)) for name, ds in self.best.items()}
         self._marker = None  # opened after the switch to SWMR, which refuses open attributes
         self._last_rows: dict[int, dict] = {}  # island -> its last appended row's fields
@@ -347,7 +174,7 @@ class RunWriter:
     def _bind_sums(self) -> None:
         """The checksum rows (a log of an earlier version has none: none are written)."""
         f = self.f
-        self._sums = _Rows(f[CHECKSUMS]) if CHECKSUMS in f else None
+        self._sums = Rows(f[CHECKSUMS]) if CHECKSUMS in f else None
         self._pending: dict[int, np.ndarray] = {}  # row -> its checksums, until committed
         self._mig_total = (0, 0)  # migration records committed, and their CRC-32
         n = int(f.attrs["generations"])
@@ -535,7 +362,7 @@ class RunWriter:
     def check_in_place(self) -> None:
         """Raise unless the log's path still names this file (not deleted, not replaced
         by another run's ``--overwrite``): the generations written since would be lost."""
-        if _file_identity(self.path) != self._identity:
+        if file_identity(self.path) != self._identity:
             raise RunLogError(
                 f"{self.path}: the run log was deleted or replaced by another process while "
                 "this run wrote it; what this run wrote since is lost"
@@ -566,55 +393,3 @@ class RunWriter:
                 self.f.close()
                 self._lock.release()
             self.check_in_place()
-
-
-def _file_identity(path) -> tuple[int, int] | None:
-    """The device and inode that ``path`` names, None if it names nothing."""
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
-    return st.st_dev, st.st_ino
-
-
-def new_sibling(path: Path, suffix: str) -> str:
-    """A new empty file ``.NAME.XXXXXXXX<suffix>`` beside ``path``, with the permissions a
-    file made there gets (the umask's, where ``mkstemp`` would give 0600)."""
-    while True:
-        # the log's name cut short, so that a long one (up to 255 bytes) still leaves room
-        name = os.path.join(path.parent, f".{path.name[:32]}.{secrets.token_hex(4)}{suffix}")
-        try:
-            os.close(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-            return name
-        except FileExistsError:
-            continue
-
-
-def put_in_place(tmp: str, final: Path, overwrite: bool) -> None:
-    """Rename the made log ``tmp`` to ``final``: with ``overwrite`` over it, with its
-    permissions; else only if ``final`` does not exist (a hard link, which fails if it
-    does, then the name dropped)."""
-    if overwrite:
-        try:  # the replaced log's permissions (a group's shared log stays the group's)
-            os.chmod(tmp, stat.S_IMODE(os.stat(final).st_mode))
-        except OSError:  # none there: the umask's
-            pass
-        os.replace(tmp, final)
-        return
-    try:
-        os.link(tmp, final)
-    except FileExistsError:
-        raise _exists(final) from None
-    except OSError:  # a file system without hard links: check, then rename
-        if final.exists():
-            raise _exists(final) from None
-        os.replace(tmp, final)
-        return
-    os.unlink(tmp)
-
-
-def _exists(path) -> LogInUse:
-    return LogInUse(
-        f"{path}: the run log exists: another run made it first (that run goes on); this "
-        "one did not start"
-    )
