@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from distga.evaluators.serial import RankTiming
-from distga.runlog import RunLogError, RunReader, WriterProcess, service
-from distga.runlog.service import LAG
+from distga.runlog import RunLogError, RunReader, WriterProcess, channel, service
+from distga.runlog.channel import LAG
 
 SHAPES = dict(
     n_islands=1, population=4, genome_length=6, n_var=2, n_constraints=6, n_peaks=2, n_ranks=2
@@ -103,7 +103,7 @@ def test_a_write_error_is_raised_once_with_the_childs_traceback(tmp_path):
 def test_messages_that_wait_are_written_together_up_to_a_bad_row(tmp_path, monkeypatch):
     # the child is stopped while rank 0 sends: it then finds every message waiting at
     # once and writes them as one batch, with the one commit for the good generations
-    monkeypatch.setattr(service, "LAG_SECONDS", 600.0)  # no wait for the stopped child
+    monkeypatch.setattr(channel, "LAG_SECONDS", 600.0)  # no wait for the stopped child
     out = tmp_path / "b.h5"
     w = WriterProcess().create(out, {"job": "x"}, **SHAPES)
     os.kill(w._proc.pid, signal.SIGSTOP)
@@ -128,10 +128,10 @@ def test_rank_0_waits_for_a_commit_sent_more_than_lag_seconds_ago(tmp_path, monk
     import time
 
     w = WriterProcess().create(tmp_path / "t.h5", {"job": "x"}, **SHAPES)
-    monkeypatch.setattr(service, "LAG_SECONDS", 600.0)  # however slow this machine is
+    monkeypatch.setattr(channel, "LAG_SECONDS", 600.0)  # however slow this machine is
     _write(w, 2)
     assert w._waiting == 2  # fresh commits: rank 0 went on
-    monkeypatch.setattr(service, "LAG_SECONDS", 0.05)
+    monkeypatch.setattr(channel, "LAG_SECONDS", 0.05)
     time.sleep(0.1)
     w.append_population(0, 2, _row(2))
     w.append_timing(2, _timing(2), 0.0)

@@ -6,6 +6,7 @@ of a killed log; ``service`` runs the writer in a child process (``child``), fed
 ``wire``.
 """
 
+from .channel import WriterStalled
 from .layout import (
     DAMAGED,
     FORMAT,
@@ -24,7 +25,6 @@ from .repair import repair
 from .service import (
     STALE_SECONDS,
     WriterProcess,
-    WriterStalled,
     changed_at,
     discard_ahead,
     start_ahead,
