@@ -12,13 +12,18 @@ from .launch import main_mpi, world
 
 __all__ = ["MasterWorkerEvaluator", "RemoteError", "main_mpi", "serve", "world"]
 
-_LAZY = ("MasterWorkerEvaluator", "RemoteError", "serve")
+# the module each lazy name is in
+_LAZY = {
+    "MasterWorkerEvaluator": "master_worker",
+    "RemoteError": "protocol",
+    "serve": "master_worker",
+}
 
 
 def __getattr__(name: str):
     # importing mpi4py.MPI initialises MPI: only the names that need it import it
     if name in _LAZY:
-        from . import master_worker
+        import importlib
 
-        return getattr(master_worker, name)
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -20,16 +20,16 @@ from mpi4py import MPI
 
 from ..evaluators.serial import Interrupted, RankTiming, Stalled
 from ..problems.base import Evaluation, Problem
-from .master_worker import (
+from .master_worker import MasterWorkerEvaluator
+from .protocol import (
     MIN_PARALLEL_SECONDS,
     STALL_CHECK_SECONDS,
     STALL_FACTOR,
     STALL_SECONDS,
     STOP_GRACE_SECONDS,
-    MasterWorkerEvaluator,
-    _poll,
-    _unpack,
+    poll,
     raise_remote,
+    unpack,
 )
 
 TAG_ITASK, TAG_ISTOP, TAG_IRESULT, TAG_IERROR = 21, 22, 23, 24
@@ -127,7 +127,7 @@ class MPIRouter:
                 self._add(r, t, j)
             rows = buf[2 + 4 * gs :].reshape(n, self._width)
             self._per_design[leader] = (time.perf_counter() - self._asked[island][0]) / max(n, 1)
-            out[island] = _unpack(rows, self.problem.n_constraints, self.problem.n_peaks)
+            out[island] = unpack(rows, self.problem.n_constraints, self.problem.n_peaks)
         self._pending = {}
         MPI.Request.Waitall(self._sends)  # every result is in: the sends are done
         self._sends.clear()
@@ -156,7 +156,7 @@ class MPIRouter:
         group = f"rank {leader} (the leader of island {island}'s ranks {self.island_ranks[island]})"
         while True:
             at = time.perf_counter() + STALL_CHECK_SECONDS
-            if _poll(
+            if poll(
                 self.world, leader, MPI.ANY_TAG, status, lambda at=at: time.perf_counter() > at
             ):
                 return
@@ -205,7 +205,7 @@ def lead_island(
     width = 1 + problem.n_constraints + problem.n_peaks + 1
     gs = group.Get_size()
     while True:
-        _poll(world, 0, MPI.ANY_TAG, status)
+        poll(world, 0, MPI.ANY_TAG, status)
         tag = status.Get_tag()
         buf = np.empty(status.Get_count(MPI.DOUBLE))
         world.Recv(buf, source=0, tag=tag)
