@@ -9,11 +9,8 @@ when ``stop_requested()`` turns true (the CLI's signal handlers set it).
 from __future__ import annotations
 
 import json
-import re
-import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,12 +19,21 @@ from .cache import CachedEvaluation, FitnessCache
 from .cache import warm_up as cache_warm_up
 from .config import Job, job_from_text
 from .evaluators.serial import Interrupted
-from .ga import Encoding, Generation, assess, evolve
+from .ga import Encoding, Generation, evolve
 from .ga.engine import warm_up as ga_warm_up
 from .hybrid import PHASES
 from .hybrid_stage import HybridStage, refine_populations
+from .outcome import (
+    RunResult,
+    failure_reason,
+    progress_line,
+    status_of,
+    summary_lines,
+    versions,
+)
 from .problems import Evaluation, make_problem
 from .protocols import Evaluator
+from .records import logged_evaluation, record_population, restore_population, restore_stage
 from .runlog import (
     UNFINISHED,
     RunReader,
@@ -36,83 +42,8 @@ from .runlog import (
     repair,
     writer_process,
 )
-from .runlog.layout import pack_rng_state, rng_state_text
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
-# a resume rebuilds its cache from this many logged generations a call
-RESTORE_BLOCK = 256
-
-
-def versions() -> dict[str, str]:
-    import numba
-
-    import distga
-
-    from .runlog import library_versions
-
-    return {
-        "distga": distga.__version__,
-        "numpy": np.__version__,
-        "numba": numba.__version__,
-        **library_versions(),
-        "python": sys.version.split()[0],
-    }
-
-
-@dataclass
-class RunResult:
-    status: str
-    stop_reason: str
-    generations: int
-    best: dict
-    analyses: int
-    seconds: float
-    path: Path
-    names: tuple[str, ...] = field(default_factory=tuple)
-
-
-def rng_json(rng: np.random.Generator) -> bytes:
-    """The generator's state as the JSON text of ``bit_generator.state``."""
-    return rng_state_text(pack_rng_state(rng.bit_generator.state))
-
-
-def progress_line(gen: Generation, new: int, hits: int, seconds: float) -> str:
-    e = gen.evaluation
-    b = gen.best_index
-    feas = "yes" if e.feasible[b] else "no "
-    return (
-        f"gen {gen.generation:4d}  best f {e.objective[b]:10.5g}  feasible {feas}  "
-        f"new {new:5d}  hits {hits:5d}  {seconds:8.3f} s"
-    )
-
-
-def summary_lines(
-    names,
-    best: dict,
-    status: str,
-    stop_reason: str,
-    generations: int,
-    analyses: int,
-    seconds: float | None = None,
-    refined: dict | None = None,
-) -> list[str]:
-    out = [
-        f"status {status}"
-        + (f" ({stop_reason})" if stop_reason else "")
-        + f", {generations} generations, {analyses} analyses"
-        + (f", {seconds:.2f} s" if seconds is not None else "")
-    ]
-    if best.get("generation", 0):
-        feas = "feasible" if best["feasible"] else "infeasible"
-        out.append(
-            f"best f = {best['objective']:.6g} ({feas}), found in generation {best['generation']}"
-        )
-        out += [f"  {n:>4s} = {v:.6g}" for n, v in zip(names, best["design"])]
-    if refined is not None:
-        feas = "feasible" if refined["feasible"] else "infeasible"
-        out.append(f"refined f = {refined['objective']:.6g} ({feas}), off the grid")
-        out += [f"  {n:>4s} = {v:.6g}" for n, v in zip(names, refined["design"])]
-    return out
 
 
 class Runner:
@@ -241,73 +172,16 @@ class Runner:
     def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rng = np.random.default_rng(self.job.seed)
         self.best = None
-        last = None
         compile_seconds = warm_up(self, self.evaluator)
-        if resume and not has_generations(self.out):  # killed before its first: start again
-            resume, self.overwrite = False, True
-        if resume:
-            with RunReader(self.out) as reader:
-                last = self._restore(reader, rng)
-                status = reader.status
-            if last.stop_reason is not None and status not in UNFINISHED:
-                if not self.quiet:
-                    self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
-                return self._result(status, last.stop_reason, last.generation, 0.0)
-            repair(self.out)
-            ev = self.evaluator
-            writer.reopen(self.out, resumed_attrs(ev.n_ranks, ev.library), ev.n_ranks)
-            if last.stop_reason is not None and self.stage is None:  # finished, not marked
-                writer.set_status(status_of(last.stop_reason), last.stop_reason)
-                writer.close()
-                return self._result(
-                    status_of(last.stop_reason), last.stop_reason, last.generation, 0.0
-                )
-        else:
-            self.prefill_cache()
-            self._create_log(writer, compile_seconds)
+        last, done = self._open_log(writer, resume, rng, compile_seconds)
+        if done is not None:
+            return done
         writer.watch(self.stop_requested, self.job.section("parallel")["stall_seconds"])
         status, reason = "failed", ""
         t_run = time.perf_counter()
-        gen = last
+        self._gen = last  # the last generation made, whatever ends the run
         try:  # from here on, whatever goes wrong is the log's status
-            if not self.quiet:
-                self.print(
-                    f"compile/load {compile_seconds:.2f} s on {self.evaluator.n_ranks} "
-                    f"rank(s); writing {self.out}"
-                )
-            self.evaluator.take_timing()
-            improve = None
-            if self.stage is not None and self.stage.memetic:
-                self.stage.attach(writer)
-                improve = self.stage.improve
-            stream = evolve(
-                self.config,
-                self.encoding,
-                self.cached,
-                rng,
-                self.fitness_config,
-                last=last,
-                improve=improve,
-            )
-            t0 = time.perf_counter()
-            for gen in stream:
-                seconds = time.perf_counter() - t0
-                timing = self.evaluator.take_timing()
-                overhead = seconds - self._analyse_seconds
-                self._analyse_seconds = 0.0
-                self._record(writer, gen, rng, seconds, timing, overhead)
-                if not self.quiet:
-                    self.print(
-                        progress_line(gen, self.cached.last_new, self.cached.last_hits, seconds)
-                    )
-                if gen.stop_reason is None and self.stop_requested():
-                    status, reason = "interrupted", "signal"
-                    break
-                t0 = time.perf_counter()
-            else:
-                if self.stage is not None:
-                    self._refine(writer, gen)
-                status, reason = status_of(gen.stop_reason), gen.stop_reason
+            status, reason = self._generations(writer, rng, last, compile_seconds)
         except Interrupted:
             status, reason = "interrupted", "signal (generation in flight dropped)"
         except KeyboardInterrupt:
@@ -323,6 +197,7 @@ class Runner:
                 finally:
                     writer.close()
         seconds = time.perf_counter() - t_run
+        gen = self._gen
         result = self._result(status, reason, gen.generation if gen else 0, seconds)
         if not self.quiet:
             for line in summary_lines(
@@ -337,6 +212,73 @@ class Runner:
             ):
                 self.print(line)
         return result
+
+    def _open_log(self, writer: WriterProcess, resume: bool, rng, compile_seconds: float):
+        """Restore the run from its log and reopen the log (``resume``), or make it; the
+        last generation restored (None for a new run) and, where the run has nothing
+        left to do, its result (else None)."""
+        if resume and not has_generations(self.out):  # killed before its first: start again
+            resume, self.overwrite = False, True
+        if not resume:
+            self.prefill_cache()
+            self._create_log(writer, compile_seconds)
+            return None, None
+        with RunReader(self.out) as reader:
+            last = self._restore(reader, rng)
+            status = reader.status
+        if last.stop_reason is not None and status not in UNFINISHED:
+            if not self.quiet:
+                self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
+            return last, self._result(status, last.stop_reason, last.generation, 0.0)
+        repair(self.out)
+        ev = self.evaluator
+        writer.reopen(self.out, resumed_attrs(ev.n_ranks, ev.library), ev.n_ranks)
+        if last.stop_reason is not None and self.stage is None:  # finished, not marked
+            status = status_of(last.stop_reason)
+            writer.set_status(status, last.stop_reason)
+            writer.close()
+            return last, self._result(status, last.stop_reason, last.generation, 0.0)
+        return last, None
+
+    def _generations(self, writer: WriterProcess, rng, last, compile_seconds: float):
+        """The GA's generations into the log, then the hybrid's refinement; the run's
+        status and its reason."""
+        if not self.quiet:
+            self.print(
+                f"compile/load {compile_seconds:.2f} s on {self.evaluator.n_ranks} "
+                f"rank(s); writing {self.out}"
+            )
+        self.evaluator.take_timing()
+        improve = None
+        if self.stage is not None and self.stage.memetic:
+            self.stage.attach(writer)
+            improve = self.stage.improve
+        stream = evolve(
+            self.config,
+            self.encoding,
+            self.cached,
+            rng,
+            self.fitness_config,
+            last=last,
+            improve=improve,
+        )
+        t0 = time.perf_counter()
+        for gen in stream:
+            self._gen = gen
+            seconds = time.perf_counter() - t0
+            timing = self.evaluator.take_timing()
+            overhead = seconds - self._analyse_seconds
+            self._analyse_seconds = 0.0
+            self._record(writer, gen, rng, seconds, timing, overhead)
+            if not self.quiet:
+                self.print(progress_line(gen, self.cached.last_new, self.cached.last_hits, seconds))
+            if gen.stop_reason is None and self.stop_requested():
+                return "interrupted", "signal"
+            t0 = time.perf_counter()
+        gen = self._gen
+        if self.stage is not None:
+            self._refine(writer, gen)
+        return status_of(gen.stop_reason), gen.stop_reason
 
     def _refine(self, writer, gen: Generation) -> None:
         """The hybrid's refinement after the GA's last generation ``gen``."""
@@ -381,7 +323,7 @@ def prefill(caches: list[FitnessCache], job: Job, paths) -> None:
                 d = r.population(isl)
                 for i in range(r.generations):
                     for cache in distinct:
-                        cache.add_generation(d["genomes"][i], _evaluation(d, i))
+                        cache.add_generation(d["genomes"][i], logged_evaluation(d, i))
 
 
 def check_warm_log(job: Job, path) -> None:
@@ -446,152 +388,3 @@ def warm_up_loops(runner) -> float:
     p = runner.problem
     cache_warm_up(p.n_constraints, p.n_peaks, runner.encoding.length)
     return time.perf_counter() - t0
-
-
-def restore_population(
-    reader: RunReader,
-    island: int,
-    cached: CachedEvaluation,
-    encoding: Encoding,
-    config,
-    fitness_config,
-    rng,
-    data: dict | None = None,
-) -> Generation:
-    """One population's state after the last logged generation: its cache rebuilt from the
-    log (every generation for scope ``run``, the last for ``generation``), its analysis
-    count, its RNG stream, and the last generation assessed again. ``data``: the rows of
-    ``reader.resume_rows(island)``, if already read."""
-    g = reader.generations
-    data = reader.resume_rows(island) if data is None else data
-    scope = cached.cache.scope
-    if scope != "none":
-        # generations together (the cache keeps each genome's first row, as one at a time)
-        first = 0 if scope == "run" else g - 1
-        for start in range(first, g, RESTORE_BLOCK):
-            rows = slice(start, min(start + RESTORE_BLOCK, g))
-            cached.cache.add_generation(_flat(data["genomes"][rows]), _evaluations(data, rows))
-    cached.total_new = int(data["new_analyses"].sum())
-    rng.bit_generator.state = reader.rng_state(island, g)
-    return assess(
-        g, data["genomes"][g - 1], encoding, _evaluation(data, g - 1), config, fitness_config
-    )
-
-
-def restore_stage(stage: HybridStage, reader: RunReader, data: dict) -> None:
-    """A population's hybrid stage as the run left it: its archive from every logged
-    generation (``data``: the population's ``resume_rows``), as the run fed it, and
-    the refinement batches the log holds, to replay."""
-    stage.add_generation(_flat(data["genomes"]), _evaluations(data, slice(None)))
-    stage.restore(reader.refinement(), data)
-
-
-def _flat(a: np.ndarray) -> np.ndarray:
-    """Generations x designs x ... as one row a design."""
-    return a.reshape(-1, *a.shape[2:])
-
-
-def _evaluations(data: dict, rows: slice) -> Evaluation:
-    """Generations ``rows`` of a population read from a run log, one row a design."""
-    return Evaluation(
-        *(_flat(data[k][rows]) for k in ("objective", "constraints", "peaks", "diverged"))
-    )
-
-
-def _evaluation(data: dict, i: int) -> Evaluation:
-    """Generation ``i`` (0-based) of a population read from a run log."""
-    return Evaluation(
-        data["objective"][i], data["constraints"][i], data["peaks"][i], data["diverged"][i]
-    )
-
-
-def generation_row(gen: Generation, cached: CachedEvaluation, seconds: float, rng) -> dict:
-    """One generation's row of the run log's per-population datasets."""
-    e = gen.evaluation
-    return {
-        "genomes": gen.genomes,
-        "designs": gen.designs,
-        "fitness": gen.fitness,
-        "objective": e.objective,
-        "diverged": e.diverged,
-        "constraints": e.constraints,
-        "peaks": e.peaks,
-        "new_analyses": cached.last_new,
-        "cache_hits": cached.last_hits,
-        "best_index": gen.best_index,
-        "best_share": gen.best_share,
-        "wall_time": seconds,
-        "rng_state": pack_rng_state(rng.bit_generator.state),
-    }
-
-
-def record_population(
-    writer, island: int, gen: Generation, cached: CachedEvaluation, seconds: float, rng, best
-) -> dict | None:
-    """Queue generation ``gen`` of population ``island``, and its best design where it
-    beats ``best`` (which the writer takes from the row); the best record after it."""
-    writer.append_population(island, gen.generation - 1, generation_row(gen, cached, seconds, rng))
-    improved = improved_best(gen, best, island)
-    if improved is None:
-        return best
-    writer.set_best_from_row(island, best_candidate(gen), gen.generation, improved["feasible"])
-    return improved
-
-
-def improved_best(gen: Generation, best: dict | None, island: int) -> dict | None:
-    """The ``best`` record of ``gen``'s best design if it beats ``best``, else None.
-
-    Feasible beats infeasible, then higher fitness wins; a tie keeps the earlier design.
-    """
-    feasible = gen.best_feasible_index >= 0
-    b = best_candidate(gen)
-    if best is not None:
-        if feasible != bool(best["feasible"]):
-            if not feasible:
-                return None
-        elif not gen.fitness[b] > best["fitness"]:
-            return None
-    e = gen.evaluation
-    return {
-        "design": gen.designs[b].copy(),
-        "genome": gen.genomes[b].copy(),
-        "objective": float(e.objective[b]),
-        "fitness": float(gen.fitness[b]),
-        "constraints": e.constraints[b].copy(),
-        "peaks": e.peaks[b].copy(),
-        "generation": gen.generation,
-        "population": island,
-        "feasible": feasible,
-    }
-
-
-def best_candidate(gen: Generation) -> int:
-    """The generation's best design: the fittest feasible one, else the fittest."""
-    return gen.best_feasible_index if gen.best_feasible_index >= 0 else gen.best_index
-
-
-_EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt)\b")
-
-
-def failure_reason(exc: BaseException, limit: int = 500) -> str:
-    """The log's ``stop_reason`` for a run that failed with ``exc``: its type and message;
-    of a message of several lines (a traceback from another rank or the writer), the
-    first line and the error it ends with (from the last line that names an exception on:
-    h5py's messages span lines), the middle cut where it is too long."""
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    if len(lines) > 2:
-        last = max((i for i, line in enumerate(lines) if _EXCEPTION_LINE.match(line)), default=0)
-        lines = [lines[0], " ".join(lines[max(last, 1) :])]
-    text = f"{type(exc).__name__}: " + " ... ".join(lines)
-    if len(text) > limit:
-        keep = (limit - 5) // 2
-        text = text[:keep] + " ... " + text[-(limit - 5 - keep) :]
-    return text
-
-
-def status_of(stop_reason: str) -> str:
-    return {
-        "converged": "converged",
-        "target_reached": "target_reached",
-        "max_generations": "max_generations",
-    }[stop_reason]

@@ -16,7 +16,7 @@ from mpi_util import REPO
 
 from distga import _numba_cache
 from distga.cli import main
-from distga.driver import failure_reason
+from distga.outcome import failure_reason
 from distga.runlog import RunLogError, RunReader, WriterProcess, repair
 
 ACTIVE = str(REPO / "jobs" / "paper-active.toml")
@@ -286,9 +286,9 @@ def test_a_log_that_a_writer_on_another_host_keeps_changing_is_left_alone(
 
     import h5py
 
-    from distga import cli
+    from distga import runcheck
 
-    monkeypatch.setattr(cli, "STALE_SECONDS", 1.0)
+    monkeypatch.setattr(runcheck, "STALE_SECONDS", 1.0)
     out = _marked_running_elsewhere(tmp_path)
     data = out.read_bytes()
     done = threading.Event()

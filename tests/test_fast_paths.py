@@ -5,7 +5,6 @@ import json
 import numpy as np
 import pytest
 
-from distga.driver import rng_json
 from distga.ga import Encoding, FitnessConfig, GAConfig, penalised_fitness
 from distga.ga.engine import assess, breed
 from distga.ga.operators import (
@@ -15,6 +14,7 @@ from distga.ga.operators import (
     rank_selection,
     tournament_selection,
 )
+from distga.outcome import rng_json
 from distga.problems.base import Evaluation
 
 

@@ -102,7 +102,14 @@ def test_only_parallel_imports_mpi4py_and_only_runlog_imports_h5py():
 def test_driver_and_cli_reach_mpi_only_through_the_parallel_layer():
     # the driver and what it runs know no MPI at all; the command starts it through
     # distga.parallel (``from . import parallel``), never through mpi4py itself
-    for f in (PKG / "driver.py", PKG / "cache.py", PKG / "config.py", PKG / "islands"):
+    for f in (
+        PKG / "driver.py",
+        PKG / "records.py",
+        PKG / "outcome.py",
+        PKG / "cache.py",
+        PKG / "config.py",
+        PKG / "islands",
+    ):
         for g in _files(str(f.relative_to(PKG))):
             assert not any(n.startswith("distga.parallel") for n in _imports(g)), g
     for name in ("cli.py", "entry.py", "__main__.py"):

@@ -237,7 +237,7 @@ def test_island_logs_check_migrations_and_their_rng(tmp_path, capsys):
 
 # -- case 4: the writer's lock -------------------------------------------------------------
 def test_a_live_log_is_never_replaced_even_when_a_read_of_it_fails(tmp_path, monkeypatch, capsys):
-    import distga.cli as cli
+    import distga.runcheck as cli  # the checks before a run
 
     out = tmp_path / "live.h5"
     sets = [*JOB_SETS, "--set", "ga.max_generations=400", "--set", "ga.stop_share=1.0"]

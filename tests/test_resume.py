@@ -255,7 +255,7 @@ def test_second_ctrl_c_ends_at_once_and_the_file_stays_readable(tmp_path, slow_r
 def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(
     tmp_path, slow_run, monkeypatch, capsys
 ):
-    import distga.cli as cli
+    import distga.runcheck as cli  # the checks before a run
 
     out = tmp_path / "live.h5"
     p = _spawn([*slow_run, "--out", str(out), "--set", "problem.repeat=100"])

@@ -16,7 +16,7 @@ from distga.runlog.reader import read_rows
 pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the fast tier not
 
 JOB = str(REPO / "jobs" / "paper-active.toml")
-# long enough that the cache is rebuilt in several blocks (driver.RESTORE_BLOCK = 256)
+# long enough that the cache is rebuilt in several blocks (records.RESTORE_BLOCK = 256)
 TOTAL, CUT = 600, 520
 ARGS = [
     "--set",

@@ -33,19 +33,9 @@ import numpy as np
 from ..cache import CachedEvaluation, FitnessCache
 from ..config import Job
 from ..driver import (
-    RunResult,
-    failure_reason,
     has_generations,
     prefill,
-    progress_line,
-    record_population,
-    restore_population,
-    restore_stage,
     resumed_attrs,
-    rng_json,
-    status_of,
-    summary_lines,
-    versions,
     warm_up,
     with_writer,
 )
@@ -53,7 +43,17 @@ from ..evaluators.serial import Interrupted
 from ..ga import Encoding, Generation, assess, breed
 from ..hybrid import PHASES
 from ..hybrid_stage import HybridStage, refine_populations
+from ..outcome import (
+    RunResult,
+    failure_reason,
+    progress_line,
+    rng_json,
+    status_of,
+    summary_lines,
+    versions,
+)
 from ..problems import make_problem
+from ..records import record_population, restore_population, restore_stage
 from ..runlog import UNFINISHED, RunReader, WriterProcess, repair
 from .migration import migrate, topology_edges
 
