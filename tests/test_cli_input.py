@@ -15,6 +15,7 @@ from distga.runlog import LogInUse, RunReader
 pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the fast tier not
 
 ACTIVE = str(REPO / "jobs" / "paper-active.toml")
+RING = str(REPO / "jobs" / "islands-ring.toml")
 QUICK = ["--set", "ga.population=30", "--set", "ga.max_generations=6", "--quiet"]
 
 
@@ -143,3 +144,39 @@ def test_two_runs_started_together_on_one_out(tmp_path):
     with RunReader(out) as r:
         assert r.status in ("converged", "max_generations") and r.generations >= 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5"]
+
+
+class _CtrlC:
+    """A serial evaluator whose third batch is a Ctrl-C with no stop flag installed."""
+
+    def __init__(self, evaluator):
+        self.inner, self.calls = evaluator, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def analyse(self, designs):
+        self.calls += 1
+        if self.calls == 3:
+            raise KeyboardInterrupt
+        return self.inner.analyse(designs)
+
+
+@pytest.mark.parametrize("islands", [1, 2])
+def test_a_ctrl_c_ends_one_population_and_islands_alike_interrupted(tmp_path, islands):
+    from distga.evaluators import SerialEvaluator
+    from distga.evaluators.router import LocalRouter
+    from distga.problems import make_problem
+    from distga.stopflag import StopFlag
+
+    job = load_job(RING if islands > 1 else ACTIVE, ["ga.population=20", "ga.max_generations=8"])
+    evaluator = _CtrlC(SerialEvaluator(make_problem(job.problem_spec())))
+    if islands > 1:
+        evaluator = LocalRouter(evaluator, islands)
+    args = SimpleNamespace(quiet=True, overwrite=False, warm_cache=[])
+    out = tmp_path / "c.h5"
+    assert cli.run_job(job, out, False, args, evaluator, StopFlag()) == 75
+    with RunReader(out) as r:
+        assert r.status == "interrupted" and r.attrs["stop_reason"] == "keyboard interrupt"
+        assert r.generations >= 1
+    assert cli.main(["resume", str(out), "--quiet"]) == 0  # it goes on from there

@@ -195,7 +195,7 @@ def test_island_run_interrupted_and_resumed_is_the_uninterrupted_run(tmp_path, j
 
 
 def test_run_stop_reason():
-    from distga.islands.runner import run_stop_reason
+    from distga.islands import run_stop_reason
 
     # stop = "all": the cap decides when it ended any island; else the last island to stop
     cap = [(23, "converged"), (20, "converged"), (25, "max_generations")]

@@ -15,6 +15,7 @@ from .migration import (
     replacement_slots,
     topology_edges,
 )
+from .streams import island_streams, run_stop_reason
 
 __all__ = [
     "EMIGRANTS",
@@ -24,13 +25,14 @@ __all__ = [
     "Migrants",
     "choose_emigrants",
     "island_streams",
+    "run_stop_reason",
     "merge",
     "migrate",
     "replacement_slots",
     "topology_edges",
 ]
 
-_LAZY = ("IslandRunner", "island_streams")
+_LAZY = ("IslandRunner",)
 
 
 def __getattr__(name: str):

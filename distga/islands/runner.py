@@ -56,33 +56,7 @@ from ..problems import make_problem
 from ..records import record_population, restore_population, restore_stage
 from ..runlog import UNFINISHED, RunReader, WriterProcess, repair
 from .migration import migrate, topology_edges
-
-
-def run_stop_reason(done: list, stop: str) -> str:
-    """Why an island run that stops now ends, from each island's ``(generation, reason)``
-    of meeting its own stop rule (None: not yet).
-
-    ``stop = "any"``: the reason of the first island to meet its rule (the first in
-    island order among those of that generation). ``stop = "all"``: "max_generations"
-    when the cap brought any island to its end, else the reason of the last island to
-    meet its rule.
-    """
-    met = [d for d in done if d]
-    if not met:
-        return "max_generations"
-    if stop == "all":
-        if any(reason == "max_generations" for _, reason in met):
-            return "max_generations"
-        last = max(g for g, _ in met)
-        return next(reason for g, reason in met if g == last)
-    first = min(g for g, _ in met)
-    return next(reason for g, reason in met if g == first)
-
-
-def island_streams(seed: int, count: int) -> tuple[list[np.random.Generator], np.random.Generator]:
-    """The islands' generators and the migrations' generator, all from ``seed``."""
-    children = np.random.SeedSequence(seed).spawn(count + 1)
-    return [np.random.default_rng(c) for c in children[:count]], np.random.default_rng(children[-1])
+from .streams import island_streams, run_stop_reason
 
 
 class IslandRunner:
@@ -247,63 +221,20 @@ class IslandRunner:
     def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
         rngs, mig_rng = island_streams(self.job.seed, self.k)
         compile_seconds = warm_up(self, self.router)
-        gens: list[Generation] | None = None
-        done = [None] * self.k  # generation at which each island met its stop rule
-        g = 0
-        if resume and not has_generations(self.out):  # killed before its first: start again
-            resume, self.overwrite = False, True
-        if resume:
-            with RunReader(self.out) as reader:
-                status = reader.status
-                gens, done = self._restore(reader, rngs, mig_rng)
-                g = reader.generations
-                stop_reason = reader.attrs.get("stop_reason", "")
-            if status not in UNFINISHED:
-                if not self.quiet:
-                    self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
-                return self._result(status, stop_reason, g, 0.0)
-            repair(self.out)
-            r = self.router
-            attrs = {
-                **resumed_attrs(r.n_ranks, r.library),
-                "island_ranks": json.dumps(r.island_ranks),
-            }
-            writer.reopen(self.out, attrs, r.n_ranks)
-            if self._stopping(done, g) and not self.stages:  # finished, not marked so
-                reason = run_stop_reason(done, self.isl["stop"])
-                writer.set_status(status_of(reason), reason)
-                writer.close()
-                return self._result(status_of(reason), reason, g, 0.0)
-        else:
-            prefill(self.caches, self.job, self.warm_logs)
-            self._create_log(writer, compile_seconds)
+        opened = self._open_log(writer, resume, rngs, mig_rng, compile_seconds)
+        if isinstance(opened, RunResult):
+            return opened
+        gens, done = opened
         writer.watch(self.stop_requested, self.job.section("parallel")["stall_seconds"])
         status, reason = "failed", ""
         t_run = time.perf_counter()
         try:  # from here on, whatever goes wrong is the log's status
-            if not self.quiet:
-                self.print(
-                    f"compile/load {compile_seconds:.2f} s; {self.k} islands on "
-                    f"{self.router.n_ranks} rank(s) {self.router.island_ranks}; "
-                    f"writing {self.out}"
-                )
-            stopping = gens is not None and self._stopping(done, g)
-            for stage in self.stages:
-                stage.attach(writer)
-            while not stopping:
-                g += 1
-                gens, stopping = self._generation(writer, g, gens, done, rngs, mig_rng)
-                if not stopping and self.stop_requested():
-                    break
-            if stopping:
-                if self.stages:
-                    self._refine(writer, g)
-                reason = run_stop_reason(done, self.isl["stop"])
-                status = status_of(reason)
-            else:
-                status, reason = "interrupted", "signal"
+            status, reason = self._generations(writer, gens, done, rngs, mig_rng, compile_seconds)
         except Interrupted:
             status, reason = "interrupted", "signal (generation in flight dropped)"
+        except KeyboardInterrupt:  # as a single population's run: interrupted, resumable
+            status, reason = "interrupted", "keyboard interrupt"
+            raise
         except BaseException as exc:
             status, reason = "failed", failure_reason(exc)
             raise
@@ -313,6 +244,7 @@ class IslandRunner:
                     writer.set_status(status, reason)
                 finally:
                     writer.close()
+        g = self._g
         result = self._result(status, reason, g, time.perf_counter() - t_run)
         if not self.quiet:
             for line in summary_lines(
@@ -327,6 +259,60 @@ class IslandRunner:
             ):
                 self.print(line)
         return result
+
+    def _open_log(self, writer: WriterProcess, resume: bool, rngs, mig_rng, compile_seconds):
+        """Restore the islands from the log and reopen it (``resume``), or make it; the
+        islands' last generations (None for a new run) and each island's generation of
+        meeting its stop rule, or, where the run has nothing left to do, its result."""
+        self._g = 0  # the last generation made, whatever ends the run
+        done = [None] * self.k  # generation at which each island met its stop rule
+        if resume and not has_generations(self.out):  # killed before its first: start again
+            resume, self.overwrite = False, True
+        if not resume:
+            prefill(self.caches, self.job, self.warm_logs)
+            self._create_log(writer, compile_seconds)
+            return None, done
+        with RunReader(self.out) as reader:
+            status = reader.status
+            gens, done = self._restore(reader, rngs, mig_rng)
+            self._g = g = reader.generations
+            stop_reason = reader.attrs.get("stop_reason", "")
+        if status not in UNFINISHED:
+            if not self.quiet:
+                self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
+            return self._result(status, stop_reason, g, 0.0)
+        repair(self.out)
+        r = self.router
+        attrs = {**resumed_attrs(r.n_ranks, r.library), "island_ranks": json.dumps(r.island_ranks)}
+        writer.reopen(self.out, attrs, r.n_ranks)
+        if self._stopping(done, g) and not self.stages:  # finished, not marked so
+            reason = run_stop_reason(done, self.isl["stop"])
+            writer.set_status(status_of(reason), reason)
+            writer.close()
+            return self._result(status_of(reason), reason, g, 0.0)
+        return gens, done
+
+    def _generations(self, writer, gens, done: list, rngs, mig_rng, compile_seconds: float):
+        """Every island's generations into the log, then the hybrid's refinement; the
+        run's status and its reason."""
+        if not self.quiet:
+            self.print(
+                f"compile/load {compile_seconds:.2f} s; {self.k} islands on "
+                f"{self.router.n_ranks} rank(s) {self.router.island_ranks}; "
+                f"writing {self.out}"
+            )
+        stopping = gens is not None and self._stopping(done, self._g)
+        for stage in self.stages:
+            stage.attach(writer)
+        while not stopping:
+            self._g += 1
+            gens, stopping = self._generation(writer, self._g, gens, done, rngs, mig_rng)
+            if not stopping and self.stop_requested():
+                return "interrupted", "signal"
+        if self.stages:
+            self._refine(writer, self._g)
+        reason = run_stop_reason(done, self.isl["stop"])
+        return status_of(reason), reason
 
     def _generation(self, writer, g: int, gens, done: list, rngs, mig_rng):
         """Generation ``g`` of every island: bred (or drawn, the first), analysed,
