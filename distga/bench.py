@@ -155,6 +155,33 @@ for line in sys.stdin:
 """
 
 
+def _batch_workers(cmd: list[str], n: int, job_path) -> list[subprocess.Popen]:
+    """``n`` batch workers, each ready (its kernels loaded)."""
+    procs = [
+        subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(n)
+    ]
+    for p in procs:
+        if p.stdout.readline().strip() != "ready":
+            for q in procs:
+                q.stdin.close()
+            error = p.stderr.read().strip().splitlines()[-1:]
+            for q in procs:
+                q.wait()
+            raise RuntimeError(f"the batch worker for {job_path} did not start: {''.join(error)}")
+    return procs
+
+
+def _timed(group: list[subprocess.Popen], reps: int) -> list[float]:
+    """Each worker's seconds for ``reps`` repeats of its batch, all started at once."""
+    for p in group:
+        p.stdin.write(f"{reps}\n")
+        p.stdin.flush()
+    return [float(p.stdout.readline()) for p in group]
+
+
 def core_ceiling(
     job_path: str,
     n: int,
@@ -174,33 +201,14 @@ def core_ceiling(
     an MPI run's speedup over this ceiling is what the parallel layer achieves.
     """
     cmd = [sys.executable, "-c", _BATCH_WORKER, str(job_path), str(designs), *overrides]
-    procs = [
-        subprocess.Popen(
-            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        for _ in range(n)
-    ]
+    procs = _batch_workers(cmd, n, job_path)
     try:
-        for p in procs:
-            if p.stdout.readline().strip() != "ready":
-                p.stdin.close()
-                error = p.stderr.read().strip().splitlines()[-1:]
-                raise RuntimeError(
-                    f"the batch worker for {job_path} did not start: {''.join(error)}"
-                )
-
-        def timed(group, reps):
-            for p in group:
-                p.stdin.write(f"{reps}\n")
-                p.stdin.flush()
-            return [float(p.stdout.readline()) for p in group]
-
-        one = timed(procs[:1], 1)[0]
+        one = _timed(procs[:1], 1)[0]
         reps = max(1, round(seconds / max(one, 1e-9)))
         rows = []
         for _ in range(pairs):
-            alone = timed(procs[:1], reps)[0]
-            together = timed(procs, reps)
+            alone = _timed(procs[:1], reps)[0]
+            together = _timed(procs, reps)
             rows.append((n * alone / (sum(together) / n), alone, max(together)))
     finally:
         for p in procs:

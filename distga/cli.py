@@ -75,34 +75,7 @@ def _seconds(text: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="distga", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run a job file")
-    r.add_argument("job", help="job file (TOML)")
-    r.add_argument("--out", required=True, help="run log to write (HDF5)")
-    r.add_argument("--seed", type=_seed, default=None, help="override the job's seed")
-    r.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        dest="overrides",
-        help="override a job value (repeatable)",
-    )
-    r.add_argument(
-        "--quiet",
-        action="store_true",
-        help="print nothing: no header, per-generation lines or summary (errors still go "
-        "to standard error; `distga info` gives the summary)",
-    )
-    g = r.add_mutually_exclusive_group()
-    g.add_argument("--resume", action="store_true", help="continue the run in --out")
-    g.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    r.add_argument(
-        "--warm-cache",
-        nargs="+",
-        default=[],
-        metavar="RUN.h5",
-        help="start with the analyses of earlier runs of the same problem",
-    )
+    _run_parser(sub.add_parser("run", help="run a job file"))
     rs = sub.add_parser("resume", help="continue a run from its log")
     rs.add_argument("run", help="run log (HDF5)")
     rs.add_argument("--quiet", action="store_true", help="print nothing (as for run)")
@@ -133,6 +106,37 @@ def build_parser() -> argparse.ArgumentParser:
         "--seconds", type=_seconds, default=1.0, help="minimum seconds per figure (default 1)"
     )
     return p
+
+
+def _run_parser(r: argparse.ArgumentParser) -> None:
+    """The arguments of ``distga run``."""
+    r.add_argument("job", help="job file (TOML)")
+    r.add_argument("--out", required=True, help="run log to write (HDF5)")
+    r.add_argument("--seed", type=_seed, default=None, help="override the job's seed")
+    r.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        dest="overrides",
+        help="override a job value (repeatable)",
+    )
+    r.add_argument(
+        "--quiet",
+        action="store_true",
+        help="print nothing: no header, per-generation lines or summary (errors still go "
+        "to standard error; `distga info` gives the summary)",
+    )
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue the run in --out")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    r.add_argument(
+        "--warm-cache",
+        nargs="+",
+        default=[],
+        metavar="RUN.h5",
+        help="start with the analyses of earlier runs of the same problem",
+    )
 
 
 def cmd_info(args) -> int:

@@ -76,7 +76,7 @@ def test_model_imports_only_numpy_numba_and_itself():
 
 
 def test_ga_knows_nothing_of_mpi_hdf5_or_the_model():
-    for f in _files("ga") + _files("islands/migration.py"):
+    for f in _files("ga") + _files("islands/migration.py") + _files("islands/streams.py"):
         for name in _imports(f):
             assert not name.startswith(
                 ("mpi4py", "h5py", "distga.model", "distga.parallel", "distga.runlog")
@@ -153,3 +153,26 @@ def test_no_private_name_is_imported_from_another_package(tmp_path, monkeypatch)
         str(f.relative_to(PKG)): _private_imports_across_packages(f) for f in PKG.rglob("*.py")
     }
     assert not any(found.values()), {k: v for k, v in found.items() if v}
+
+
+MAX_MODULE_LINES = 400
+MAX_FUNCTION_LINES = 60
+GENERATED = {"model/_block.py"}  # written by model/_codegen.py, checked equal to its output
+
+
+def test_no_module_over_400_lines_and_no_function_over_60():
+    modules, functions = {}, {}
+    for f in sorted(PKG.rglob("*.py")):
+        name = str(f.relative_to(PKG))
+        if name in GENERATED:
+            continue
+        text = f.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            modules[name] = len(text.splitlines())
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    functions[f"{name}:{node.name}"] = lines
+    assert not modules, modules
+    assert not functions, functions

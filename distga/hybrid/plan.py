@@ -195,20 +195,26 @@ def refine(
     if config.continuous:
         refined = _continuous(found, grid, config, batch("continuous"), lambda: asked[0], path)
     if refined is not None and config.regrid:  # outside the evaluations
-        near = np.vstack(
-            [cell_corners(grid, refined[0])] + [nearest_levels(grid, x)[None] for x in path]
-        )
-        _, first = np.unique(near, axis=0, return_index=True)
-        near = near[np.sort(first)]
-        e = on_grid("regrid")(near)
-        f, g = np.asarray(e.objective), np.asarray(e.constraints)
-        b = int(rank(f, g)[0])
-        found += search([near[b]], [(float(f[b]), g[b])], "regrid", config.regrid_steps)
+        start, value = _regrid_start(grid, refined[0], path, on_grid("regrid"))
+        found += search([start], [value], "regrid", config.regrid_steps)
     best = None
     for L, f, g in found:
         if best is None or better(f, g, best[2], best[3]):
             best = (L, grid.values(L), f, g)
     return HybridResult(best, refined)
+
+
+def _regrid_start(grid: Encoding, design: np.ndarray, path: list, evaluate_levels):
+    """Where the grid search starts again: the best of the grid points nearest the SLSQP
+    iterates ``path`` and the corners of the refined ``design``'s cell (one batch), with
+    its (objective, constraints)."""
+    near = np.vstack([cell_corners(grid, design)] + [nearest_levels(grid, x)[None] for x in path])
+    _, first = np.unique(near, axis=0, return_index=True)
+    near = near[np.sort(first)]
+    e = evaluate_levels(near)
+    f, g = np.asarray(e.objective), np.asarray(e.constraints)
+    b = int(rank(f, g)[0])
+    return near[b], (float(f[b]), g[b])
 
 
 def _continuous(found, grid: Encoding, config: HybridConfig, ev, asked, path: list):

@@ -127,41 +127,18 @@ def _built_everywhere(comm, spec: dict):
 
 
 def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
-    from .master_worker import MasterWorkerEvaluator, serve
-
-    rank = comm.Get_rank()
-    if rank != 0:
-        from ..runlog import discard_ahead
-
-        discard_ahead()  # one started where the launcher's variables did not tell the rank
-        for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
-            signal.signal(s, lambda *_: None)  # rank 0 decides; it stops us
-        from .._numba_start import start
-
-        start()  # while rank 0 checks the job: it would wait for this after the setup
-        setup = receive_setup(comm)
-        if not setup["ok"]:
-            return setup["code"]
-        problem, error = build_problem(setup["spec"])
-        comm.gather(error, root=0)
-        if not comm.bcast(None, root=0):  # a rank could not build it: rank 0 says why
-            return 1
-        if setup["islands"] > 1:
-            from .islands_mpi import lead_island, split_islands
-
-            _, group, _ = split_islands(comm, setup["islands"])
-            if group.Get_rank() == 0:
-                return lead_island(problem, comm, group, *setup["parallel"])
-            return serve(problem, group, fault=_fault_hook())
-        return serve(problem, comm, fault=_fault_hook())
+    """``distga run`` under MPI: rank 0 checks the job, tells the other ranks, and runs it;
+    every other rank serves analyses (an island leader its island's group) until told
+    to stop. The exit code of this rank."""
+    if comm.Get_rank() != 0:
+        return _other_rank(comm)
     try:
         job, out, resume = prepare_run(args)
-        count = job.section("islands")["count"]
         par = job.section("parallel")
         setup = {
             "ok": True,
             "spec": job.problem_spec(),
-            "islands": count,
+            "islands": job.section("islands")["count"],
             "parallel": (par["master_share"], par["chunking"], par["min_parallel_seconds"]),
         }
     except usage_error as e:
@@ -179,28 +156,7 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
     evaluator = None
     code = 1
     try:
-        if count > 1:
-            from .islands_mpi import MPIRouter, split_islands
-
-            _, group, ranks = split_islands(comm, count)
-            evaluator = MPIRouter(problem, comm, group, ranks, *setup["parallel"])
-            evaluator.stall_seconds = evaluator.local.stall_seconds = par["stall_seconds"]
-            evaluator.stall_factor = evaluator.local.stall_factor = par["stall_factor"]
-        else:
-            evaluator = MasterWorkerEvaluator(
-                problem, comm, *setup["parallel"][:2], min_parallel_seconds=setup["parallel"][2]
-            )
-            evaluator.stall_seconds = par["stall_seconds"]
-            evaluator.stall_factor = par["stall_factor"]
-            fault = _fault_hook()
-            if fault is not None:  # the test hook on rank 0: the master's own failure
-                analyse = evaluator.analyse
-
-                def faulty(designs, analyse=analyse, ev=evaluator):
-                    fault(ev.batches)
-                    return analyse(designs)
-
-                evaluator.analyse = faulty
+        evaluator = _evaluator(comm, problem, setup, par)
         code = run_job(job, out, resume, args, evaluator)
     except BaseException:
         traceback.print_exc()
@@ -214,3 +170,61 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
         except Exception:
             comm.Abort(code or 1)
     return code
+
+
+def _other_rank(comm) -> int:
+    """A rank other than 0: rank 0's setup, then analyses until rank 0 stops it."""
+    from ..runlog import discard_ahead
+    from .master_worker import serve
+
+    discard_ahead()  # one started where the launcher's variables did not tell the rank
+    for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
+        signal.signal(s, lambda *_: None)  # rank 0 decides; it stops us
+    from .._numba_start import start
+
+    start()  # while rank 0 checks the job: it would wait for this after the setup
+    setup = receive_setup(comm)
+    if not setup["ok"]:
+        return setup["code"]
+    problem, error = build_problem(setup["spec"])
+    comm.gather(error, root=0)
+    if not comm.bcast(None, root=0):  # a rank could not build it: rank 0 says why
+        return 1
+    if setup["islands"] > 1:
+        from .islands_mpi import lead_island, split_islands
+
+        _, group, _ = split_islands(comm, setup["islands"])
+        if group.Get_rank() == 0:
+            return lead_island(problem, comm, group, *setup["parallel"])
+        return serve(problem, group, fault=_fault_hook())
+    return serve(problem, comm, fault=_fault_hook())
+
+
+def _evaluator(comm, problem, setup: dict, par: dict):
+    """Rank 0's evaluator: the island router over the islands' groups, or the
+    master/worker evaluator over every rank (with the test hook's fault, if set)."""
+    from .master_worker import MasterWorkerEvaluator
+
+    if setup["islands"] > 1:
+        from .islands_mpi import MPIRouter, split_islands
+
+        _, group, ranks = split_islands(comm, setup["islands"])
+        evaluator = MPIRouter(problem, comm, group, ranks, *setup["parallel"])
+        evaluator.stall_seconds = evaluator.local.stall_seconds = par["stall_seconds"]
+        evaluator.stall_factor = evaluator.local.stall_factor = par["stall_factor"]
+        return evaluator
+    evaluator = MasterWorkerEvaluator(
+        problem, comm, *setup["parallel"][:2], min_parallel_seconds=setup["parallel"][2]
+    )
+    evaluator.stall_seconds = par["stall_seconds"]
+    evaluator.stall_factor = par["stall_factor"]
+    fault = _fault_hook()
+    if fault is not None:  # the test hook on rank 0: the master's own failure
+        analyse = evaluator.analyse
+
+        def faulty(designs, analyse=analyse, ev=evaluator):
+            fault(ev.batches)
+            return analyse(designs)
+
+        evaluator.analyse = faulty
+    return evaluator
