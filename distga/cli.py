@@ -284,6 +284,10 @@ def _run_command(args, stop: StopFlag) -> int:
     if comm is not None:
         stop.install()  # again: starting MPI may have set handlers of its own
     if comm is not None and comm.Get_size() > 1:
+        if comm.Get_rank() != 0:  # a writer started where the launcher did not say the rank
+            from .runlog import discard_ahead
+
+            discard_ahead()
         return parallel.main_mpi(
             comm,
             args,

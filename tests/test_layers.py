@@ -176,3 +176,8 @@ def test_no_module_over_400_lines_and_no_function_over_60():
                     functions[f"{name}:{node.name}"] = lines
     assert not modules, modules
     assert not functions, functions
+
+
+def test_the_mpi_layer_never_imports_the_run_log():
+    for f in _files("parallel"):
+        assert not any(n.startswith("distga.runlog") for n in _imports(f)), f

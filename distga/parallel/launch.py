@@ -174,10 +174,8 @@ def main_mpi(comm, args, prepare_run, run_job, usage_error) -> int:
 
 def _other_rank(comm) -> int:
     """A rank other than 0: rank 0's setup, then analyses until rank 0 stops it."""
-    from ..runlog import discard_ahead
     from .master_worker import serve
 
-    discard_ahead()  # one started where the launcher's variables did not tell the rank
     for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
         signal.signal(s, lambda *_: None)  # rank 0 decides; it stops us
     from .._numba_start import start
