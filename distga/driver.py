@@ -16,19 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from .cache import CachedEvaluation, FitnessCache
-from .cache import warm_up as cache_warm_up
 from .config import Job, job_from_text
-from .evaluators.serial import Interrupted
 from .ga import Encoding, Generation, evolve
-from .ga.engine import warm_up as ga_warm_up
 from .hybrid import PHASES
 from .hybrid_stage import HybridStage, refine_populations
+from .lifecycle import RunLifecycle
 from .outcome import (
     RunResult,
-    failure_reason,
     progress_line,
     status_of,
-    summary_lines,
     versions,
 )
 from .problems import Evaluation, make_problem
@@ -40,13 +36,12 @@ from .runlog import (
     WriterProcess,
     refuse_in_use,
     repair,
-    writer_process,
 )
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 
 
-class Runner:
+class Runner(RunLifecycle):
     """One population's run from a job, writing to ``out``.
 
     Parameters
@@ -166,70 +161,35 @@ class Runner:
         return gen
 
     # -- the loop ----------------------------------------------------------
-    def run(self, resume: bool = False) -> RunResult:
-        return with_writer(lambda writer: self._run(writer, resume), self.stop_requested)
-
-    def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
-        rng = np.random.default_rng(self.job.seed)
+    # -- the life cycle's steps (``lifecycle.RunLifecycle``) ---------------------
+    def _streams(self):
         self.best = None
-        compile_seconds = warm_up(self, self.evaluator)
-        last, done = self._open_log(writer, resume, rng, compile_seconds)
-        if done is not None:
-            return done
-        writer.watch(self.stop_requested, self.job.section("parallel")["stall_seconds"])
-        status, reason = "failed", ""
-        t_run = time.perf_counter()
-        self._gen = last  # the last generation made, whatever ends the run
-        try:  # from here on, whatever goes wrong is the log's status
-            status, reason = self._generations(writer, rng, last, compile_seconds)
-        except Interrupted:
-            status, reason = "interrupted", "signal (generation in flight dropped)"
-        except KeyboardInterrupt:
-            status, reason = "interrupted", "keyboard interrupt"
-            raise
-        except BaseException as exc:
-            status, reason = "failed", failure_reason(exc)
-            raise
-        finally:
-            if not writer.closed:  # a writer that died has raised why; nothing to tell it
-                try:
-                    writer.set_status(status, reason)
-                finally:
-                    writer.close()
-        seconds = time.perf_counter() - t_run
-        gen = self._gen
-        result = self._result(status, reason, gen.generation if gen else 0, seconds)
-        if not self.quiet:
-            for line in summary_lines(
-                self.problem.names,
-                self.best or {},
-                status,
-                reason,
-                result.generations,
-                result.analyses,
-                seconds,
-                self.refined,
-            ):
-                self.print(line)
-        return result
+        return np.random.default_rng(self.job.seed)
+
+    def _evaluator(self):
+        return self.evaluator
+
+    def _made(self) -> int:
+        return self._gen.generation if self._gen is not None else 0
 
     def _open_log(self, writer: WriterProcess, resume: bool, rng, compile_seconds: float):
         """Restore the run from its log and reopen the log (``resume``), or make it; the
-        last generation restored (None for a new run) and, where the run has nothing
-        left to do, its result (else None)."""
+        last generation restored (None for a new run), or, where the run has nothing
+        left to do, its result."""
+        self._gen = None  # the last generation made, whatever ends the run
         if resume and not has_generations(self.out):  # killed before its first: start again
             resume, self.overwrite = False, True
         if not resume:
             self.prefill_cache()
             self._create_log(writer, compile_seconds)
-            return None, None
+            return None
         with RunReader(self.out) as reader:
             last = self._restore(reader, rng)
             status = reader.status
         if last.stop_reason is not None and status not in UNFINISHED:
             if not self.quiet:
                 self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
-            return last, self._result(status, last.stop_reason, last.generation, 0.0)
+            return self._result(status, last.stop_reason, last.generation, 0.0)
         repair(self.out)
         ev = self.evaluator
         writer.reopen(self.out, resumed_attrs(ev.n_ranks, ev.library), ev.n_ranks)
@@ -237,10 +197,11 @@ class Runner:
             status = status_of(last.stop_reason)
             writer.set_status(status, last.stop_reason)
             writer.close()
-            return last, self._result(status, last.stop_reason, last.generation, 0.0)
-        return last, None
+            return self._result(status, last.stop_reason, last.generation, 0.0)
+        self._gen = last
+        return last
 
-    def _generations(self, writer: WriterProcess, rng, last, compile_seconds: float):
+    def _generations(self, writer: WriterProcess, last, rng, compile_seconds: float):
         """The GA's generations into the log, then the hybrid's refinement; the run's
         status and its reason."""
         if not self.quiet:
@@ -344,22 +305,6 @@ def check_warm_log(job: Job, path) -> None:
         )
 
 
-def with_writer(body: Callable[[WriterProcess], RunResult], stop=None) -> RunResult:
-    """``body(writer)`` with a run log writer process, closed after it (on an error the
-    child closes the file itself, status ``failed`` unless one was set). ``stop``: the
-    run's stop flag; the writer is told of a stop signal (``WriterProcess.note_stop``)."""
-    writer = writer_process()  # started ahead, or now: its imports overlap the warm-up
-    if hasattr(stop, "on_stop"):
-        stop.on_stop(writer.note_stop)
-    try:
-        result = body(writer)
-    except BaseException:
-        writer.abandon()
-        raise
-    writer.close()
-    return result
-
-
 def resumed_attrs(n_ranks: int, library: str) -> dict:
     """The root attributes a resumed run sets: the ranks and the MPI it goes on with."""
     return {"n_ranks": n_ranks, "mpi_library": library}
@@ -371,20 +316,3 @@ def has_generations(path) -> bool:
     refuse_in_use(path)
     with RunReader(path) as reader:
         return reader.generations > 0
-
-
-def warm_up(runner, evaluator) -> float:
-    """Compile or load everything ``runner``'s job runs; the seconds: the GA's and the
-    cache's loops first, so that the evaluator's warm-up, which waits for the other
-    ranks to load their kernels, waits the less."""
-    loops = warm_up_loops(runner)
-    return evaluator.warm_up() + loops
-
-
-def warm_up_loops(runner) -> float:
-    """Compile or load the GA's and the cache's loops for ``runner``'s job; seconds taken."""
-    t0 = time.perf_counter()
-    ga_warm_up(runner.config, runner.encoding, runner.fitness_config)
-    p = runner.problem
-    cache_warm_up(p.n_constraints, p.n_peaks, runner.encoding.length)
-    return time.perf_counter() - t0

@@ -37,7 +37,7 @@ def cache_location() -> str:
 
 def compile_job(job: Job) -> float:
     """Compile (or load) everything a run of ``job`` compiles; seconds taken."""
-    from .driver import warm_up_loops
+    from .lifecycle import warm_up_loops
     from .evaluators import SerialEvaluator
     from .ga import Encoding
     from .problems import make_problem

@@ -36,20 +36,16 @@ from ..driver import (
     has_generations,
     prefill,
     resumed_attrs,
-    warm_up,
-    with_writer,
 )
-from ..evaluators.serial import Interrupted
 from ..ga import Encoding, Generation, assess, breed
 from ..hybrid import PHASES
 from ..hybrid_stage import HybridStage, refine_populations
+from ..lifecycle import RunLifecycle
 from ..outcome import (
     RunResult,
-    failure_reason,
     progress_line,
     rng_json,
     status_of,
-    summary_lines,
     versions,
 )
 from ..problems import make_problem
@@ -59,7 +55,7 @@ from .migration import migrate, topology_edges
 from .streams import island_streams, run_stop_reason
 
 
-class IslandRunner:
+class IslandRunner(RunLifecycle):
     """Run a job with ``[islands] count >= 2`` through ``router``, writing ``out``."""
 
     def __init__(
@@ -202,9 +198,6 @@ class IslandRunner:
         self.best = {k: v for k, v in reader.best().items()}
         return gens, done
 
-    def run(self, resume: bool = False) -> RunResult:
-        return with_writer(lambda writer: self._run(writer, resume), self.stop_requested)
-
     def _stopping(self, done: list, g: int) -> bool:
         """Whether the run stops after generation ``g``."""
         met = any(done) if self.isl["stop"] == "any" else all(done)
@@ -218,49 +211,17 @@ class IslandRunner:
             status, reason, g, self.best or {}, analyses, seconds, self.out, self.problem.names
         )
 
-    def _run(self, writer: WriterProcess, resume: bool) -> RunResult:
-        rngs, mig_rng = island_streams(self.job.seed, self.k)
-        compile_seconds = warm_up(self, self.router)
-        opened = self._open_log(writer, resume, rngs, mig_rng, compile_seconds)
-        if isinstance(opened, RunResult):
-            return opened
-        gens, done = opened
-        writer.watch(self.stop_requested, self.job.section("parallel")["stall_seconds"])
-        status, reason = "failed", ""
-        t_run = time.perf_counter()
-        try:  # from here on, whatever goes wrong is the log's status
-            status, reason = self._generations(writer, gens, done, rngs, mig_rng, compile_seconds)
-        except Interrupted:
-            status, reason = "interrupted", "signal (generation in flight dropped)"
-        except KeyboardInterrupt:  # as a single population's run: interrupted, resumable
-            status, reason = "interrupted", "keyboard interrupt"
-            raise
-        except BaseException as exc:
-            status, reason = "failed", failure_reason(exc)
-            raise
-        finally:
-            if not writer.closed:  # a writer that died has raised why; nothing to tell it
-                try:
-                    writer.set_status(status, reason)
-                finally:
-                    writer.close()
-        g = self._g
-        result = self._result(status, reason, g, time.perf_counter() - t_run)
-        if not self.quiet:
-            for line in summary_lines(
-                self.problem.names,
-                self.best or {},
-                status,
-                reason,
-                g,
-                result.analyses,
-                result.seconds,
-                self.refined,
-            ):
-                self.print(line)
-        return result
+    # -- the life cycle's steps (``lifecycle.RunLifecycle``) ---------------------
+    def _streams(self):
+        return island_streams(self.job.seed, self.k)
 
-    def _open_log(self, writer: WriterProcess, resume: bool, rngs, mig_rng, compile_seconds):
+    def _evaluator(self):
+        return self.router
+
+    def _made(self) -> int:
+        return self._g
+
+    def _open_log(self, writer: WriterProcess, resume: bool, streams, compile_seconds):
         """Restore the islands from the log and reopen it (``resume``), or make it; the
         islands' last generations (None for a new run) and each island's generation of
         meeting its stop rule, or, where the run has nothing left to do, its result."""
@@ -274,7 +235,7 @@ class IslandRunner:
             return None, done
         with RunReader(self.out) as reader:
             status = reader.status
-            gens, done = self._restore(reader, rngs, mig_rng)
+            gens, done = self._restore(reader, *streams)
             self._g = g = reader.generations
             stop_reason = reader.attrs.get("stop_reason", "")
         if status not in UNFINISHED:
@@ -292,9 +253,10 @@ class IslandRunner:
             return self._result(status_of(reason), reason, g, 0.0)
         return gens, done
 
-    def _generations(self, writer, gens, done: list, rngs, mig_rng, compile_seconds: float):
+    def _generations(self, writer, state, streams, compile_seconds: float):
         """Every island's generations into the log, then the hybrid's refinement; the
         run's status and its reason."""
+        (gens, done), (rngs, mig_rng) = state, streams
         if not self.quiet:
             self.print(
                 f"compile/load {compile_seconds:.2f} s; {self.k} islands on "
