@@ -37,9 +37,9 @@ def cache_location() -> str:
 
 def compile_job(job: Job) -> float:
     """Compile (or load) everything a run of ``job`` compiles; seconds taken."""
-    from .lifecycle import warm_up_loops
     from .evaluators import SerialEvaluator
     from .ga import Encoding
+    from .lifecycle import warm_up_loops
     from .problems import make_problem
 
     t0 = time.perf_counter()
