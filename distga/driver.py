@@ -163,7 +163,6 @@ class Runner(RunLifecycle):
     # -- the loop ----------------------------------------------------------
     # -- the life cycle's steps (``lifecycle.RunLifecycle``) ---------------------
     def _streams(self):
-        self.best = None
         return np.random.default_rng(self.job.seed)
 
     def _evaluator(self):
@@ -177,6 +176,7 @@ class Runner(RunLifecycle):
         last generation restored (None for a new run), or, where the run has nothing
         left to do, its result."""
         self._gen = None  # the last generation made, whatever ends the run
+        self.best = None  # a resume restores it from the log
         if resume and not has_generations(self.out):  # killed before its first: start again
             resume, self.overwrite = False, True
         if not resume:

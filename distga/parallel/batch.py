@@ -65,6 +65,8 @@ class Batch:
         self.running: list = []  # at most one (chunk, future) on the helper thread
         self.dropping = False  # a stop was requested: nothing more is handed out
         self.status = MPI.Status()
+        # a probe for any worker's message (the same arguments every turn of the loop)
+        self.any_message = dict(source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=self.status)
 
     # -- chunks ---------------------------------------------------------------
     def left(self) -> bool:
@@ -232,10 +234,9 @@ class Batch:
     def step(self) -> None:
         """One turn of the loop: a result taken, the block collected, a stop or a stall
         seen, a chunk started here, or a bounded wait."""
-        ev, status = self.ev, self.status
+        ev = self.ev
         # twice: one probe can merely make MPI progress a message that the next sees
-        any_source = dict(source=MPI.ANY_SOURCE, tag=MPI.ANY_TAG, status=status)
-        if ev.comm.Iprobe(**any_source) or ev.comm.Iprobe(**any_source):
+        if ev.comm.Iprobe(**self.any_message) or ev.comm.Iprobe(**self.any_message):
             self.top_up(self.receive())
             return
         if self.running and ev._block_done.acquire(blocking=False):  # the block is done

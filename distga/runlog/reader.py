@@ -166,17 +166,11 @@ LIVE_PAUSE = 0.1  # seconds between the tries
 
 
 def _open_swmr_live(p: Path) -> h5py.File:
-    """``_open_swmr``, tried again while the log's writer is alive: between its open and
-    its switch to SWMR mode (milliseconds) a writer's log refuses SWMR readers."""
-    for _ in range(LIVE_TRIES - 1):
-        try:
-            return _open_swmr(p)
-        except (OSError, RuntimeError, ValueError):
-            if not locked(p):
-                break
-        time.sleep(LIVE_PAUSE)
+    """``_open_swmr``, tried again while the log's writer is alive (``read_retrying``):
+    between its open and its switch to SWMR mode (milliseconds) a writer's log refuses
+    SWMR readers."""
     try:
-        return _open_swmr(p)
+        return read_retrying(p, lambda: _open_swmr(p))
     except (OSError, RuntimeError, ValueError) as e:
         raise RunLogError(
             f"{p}: cannot be opened as a run log, truncated or corrupt ({e})"
