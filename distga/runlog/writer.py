@@ -79,8 +79,8 @@ class RunWriter:
         # makes the datasets (about 1 s for 200 islands) leaves no half-made log behind
         final = Path(os.path.realpath(self.path))  # through a link, its target, as "w" did
         self._lock = LogLock(final)  # held until the close: no other run replaces it
-        if not self._lock.acquire():
-            raise in_use(self.path)
+        if not self._lock.acquire():  # another run holds it: for a new log, it makes it now
+            raise in_use(self.path) if overwrite else exists_error(self.path)
         shapes = (n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks)
         try:
             self._make(final, attrs, overwrite, shapes, refinement_phases)
