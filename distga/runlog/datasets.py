@@ -11,7 +11,15 @@ import numpy as np
 
 from . import checksums, refinement
 from .checksums import CHECKSUMS, TIMING_ORDER
-from .layout import FORMAT, FORMAT_VERSION, PER_GENERATION, RANK_TIMING, RNG_BYTES, chunk_rows
+from .layout import (
+    FORMAT,
+    FORMAT_VERSION,
+    PER_GENERATION,
+    RANK_TIMING,
+    RNG_BYTES,
+    Shapes,
+    chunk_rows,
+)
 from .reader import read_rows
 
 
@@ -61,18 +69,10 @@ class Rows:
             self.fspace = self.ds.id.get_space()
 
 
-def create(
-    f: h5py.File,
-    attrs: dict,
-    n_islands: int,
-    population: int,
-    genome_length: int,
-    n_var: int,
-    n_constraints: int,
-    n_peaks: int,
-    n_ranks: int,
-) -> None:
+def create(f: h5py.File, attrs: dict, shapes: Shapes) -> None:
     """Make a new log's root attributes and every dataset of ``layout`` in ``f``."""
+    n_islands, n_var, genome_length = shapes.n_islands, shapes.n_var, shapes.genome_length
+    n_constraints, n_peaks = shapes.n_constraints, shapes.n_peaks
     f.attrs["format"] = FORMAT
     f.attrs["format_version"] = FORMAT_VERSION
     f.attrs["status"] = "running"
@@ -83,10 +83,10 @@ def create(
     refinement.ensure_analyses(f)
     for k, v in attrs.items():
         f.attrs[k] = v
-    dims = {"P": population, "L": genome_length, "V": n_var, "M": n_constraints, "K": n_peaks}
+    dims = dict(P=shapes.population, L=genome_length, V=n_var, M=n_constraints, K=n_peaks)
     for i in range(n_islands):
         _population(f.create_group(f"populations/{i}"), dims, n_islands)
-    _timing(f.create_group("timing"), n_ranks)
+    _timing(f.create_group("timing"), shapes.n_ranks)
     _best(f.create_group("best"), n_var, genome_length, n_constraints, n_peaks)
     _tables(f, n_islands, genome_length)
 

@@ -31,6 +31,7 @@ import errno
 import json
 import os
 import struct
+from typing import NamedTuple
 
 import h5py
 import numpy as np
@@ -46,6 +47,19 @@ UNFINISHED = (
     "failed",
 )  # the statuses of a run that a resume goes on with
 RNG_BYTES = 512
+
+
+class Shapes(NamedTuple):
+    """The fixed sizes of a log's datasets (``RunWriter``'s keyword arguments)."""
+
+    n_islands: int
+    population: int
+    genome_length: int
+    n_var: int
+    n_constraints: int
+    n_peaks: int
+    n_ranks: int
+
 
 PER_GENERATION = {
     # name: (trailing shape key, dtype, compression)

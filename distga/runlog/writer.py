@@ -38,6 +38,7 @@ from .layout import (
     RNG_BYTES,
     STATUSES,
     RunLogError,
+    Shapes,
     in_use,
     rng_state_text,
 )
@@ -51,8 +52,8 @@ class RunWriter:
     ----------
     path : output file; must not exist unless ``overwrite``
     attrs : root attributes (job, seed, n_ranks, ...) written at creation
-    n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks :
-        the fixed shapes of every dataset
+    shapes : n_islands, population, genome_length, n_var, n_constraints, n_peaks and
+        n_ranks (``layout.Shapes``), the fixed shapes of every dataset
     """
 
     def __init__(
@@ -60,17 +61,15 @@ class RunWriter:
         path: str | os.PathLike,
         attrs: dict,
         *,
-        n_islands: int,
-        population: int,
-        genome_length: int,
-        n_var: int,
-        n_constraints: int,
-        n_peaks: int,
-        n_ranks: int,
         overwrite: bool = False,
         refinement_phases: tuple[str, ...] = (),
+        **shapes: int,
     ) -> None:
         self.path = Path(path)
+        try:
+            shapes = Shapes(**shapes)
+        except TypeError as e:  # a missing or unknown size
+            raise TypeError(f"RunWriter: {e}; the sizes are {', '.join(Shapes._fields)}") from None
         if self.path.exists() and not self.path.is_file():
             raise RunLogError(f"{self.path}: not a regular file (a folder, device, pipe or socket)")
         if not overwrite and self.path.exists():
@@ -81,7 +80,6 @@ class RunWriter:
         self._lock = LogLock(final)  # held until the close: no other run replaces it
         if not self._lock.acquire():  # another run holds it: for a new log, it makes it now
             raise in_use(self.path) if overwrite else exists_error(self.path)
-        shapes = (n_islands, population, genome_length, n_var, n_constraints, n_peaks, n_ranks)
         try:
             self._make(final, attrs, overwrite, shapes, refinement_phases)
         except BaseException:
@@ -89,7 +87,7 @@ class RunWriter:
             raise
         self.generations = 0
 
-    def _make(self, final: Path, attrs: dict, overwrite: bool, shapes: tuple, phases=()) -> None:
+    def _make(self, final: Path, attrs: dict, overwrite: bool, shapes: Shapes, phases=()) -> None:
         """Make the log complete under a temporary name, then put it in place (with the
         hybrid's refinement datasets where ``phases`` names its phases)."""
         tmp = new_sibling(final, ".creating")
@@ -97,8 +95,10 @@ class RunWriter:
             self.f = h5py.File(tmp, "w", libver="latest")
             try:
                 if phases:  # the hybrid's rows, made before the switch to SWMR
-                    refinement.create(self.f, phases, *shapes[3:6])
-                self._create(attrs, *shapes)
+                    refinement.create(
+                        self.f, phases, shapes.n_var, shapes.n_constraints, shapes.n_peaks
+                    )
+                self._create(attrs, shapes)
                 put_in_place(tmp, final, overwrite)
                 self._identity = file_identity(final)
             except BaseException:
@@ -150,8 +150,8 @@ class RunWriter:
         self.f.swmr_mode = True
         self._identity = file_identity(self.path)
 
-    def _create(self, attrs: dict, *shapes: int) -> None:
-        datasets.create(self.f, attrs, *shapes)
+    def _create(self, attrs: dict, shapes: Shapes) -> None:
+        datasets.create(self.f, attrs, shapes)
         self._bind()
         self.f.flush()
         self.f.swmr_mode = True
