@@ -301,13 +301,9 @@ def _run_command(args, stop: StopFlag) -> int:
         print(f"distga: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     from .evaluators import make_evaluator
-    from .evaluators.router import LocalRouter
     from .problems import make_problem
 
     evaluator = make_evaluator(make_problem(job.problem_spec()), job.section("parallel"))
-    count = job.section("islands")["count"]
-    if count > 1:
-        evaluator = LocalRouter(evaluator, count)
     code = 1
     try:
         code = run_job(job, out, resume, args, evaluator, stop)
@@ -327,14 +323,8 @@ def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag) -> in
         print_fn=say,
         warm_logs=getattr(args, "warm_cache", []),
     )
-    if job.section("islands")["count"] > 1:
-        from .islands import IslandRunner
-
-        runner = IslandRunner(job, evaluator, out, **common)
-    else:
-        runner = Runner(job, evaluator, out, **common)
     try:
-        result = runner.run(resume=resume)
+        result = Runner(job, evaluator, out, **common).run(resume=resume)
     except KeyboardInterrupt:
         print("distga: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -1,13 +1,28 @@
-"""Run a job: the GA loop wired to the cache, an evaluator and the run log.
+"""The one run engine: a job's GA over an archipelago of k >= 1 islands, wired to the
+caches, an evaluator and the run log.
 
-This layer is serial code around pure parts: it takes any evaluator with
-``analyse(designs)`` (serial or MPI master) and never imports mpi4py. It also
-restores a run from its log (``resume``) and stops cleanly between generations
-when ``stop_requested()`` turns true (the CLI's signal handlers set it).
+One population is an archipelago of one. Per generation::
+
+    for every island: improve its last generation (a memetic step, where one is due)
+    for every island: ask its GA for the genomes to evaluate (random, generation 1)
+    submit every island's designs that its cache has not seen; collect; tell each island
+    if islands and generation % migration_interval == 0: migrate
+    record every island, commit; stop when one island (stop = "any") or every island
+        (stop = "all") has met its stop rule, or at max_generations
+    then, with [hybrid], refine each island's elites in turn
+
+Seeds: one population draws from ``default_rng(seed)``; island i of an island run from
+``SeedSequence(seed).spawn(count + 1)[i]``, its migrations from the last child.
+
+This layer is serial code around pure parts (the GA, the migrations): the analyses go
+through an island *router* (``submit(island, designs)``, ``collect()``); a plain
+``Evaluator`` is routed in this process. It never imports mpi4py. The run's life (the
+writer, the warm-up, statuses, interrupts) is ``lifecycle.RunLifecycle``'s.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -16,38 +31,37 @@ from pathlib import Path
 import numpy as np
 
 from .cache import CachedEvaluation, FitnessCache
-from .config import Job, job_from_text
-from .ga import Encoding, Generation, evolve
+from .config import Job
+from .evaluators.router import LocalRouter
+from .ga import Encoding, Population
 from .hybrid import PHASES
 from .hybrid_stage import HybridStage, refine_populations
+from .islands import island_streams, migrate, run_stop_reason, topology_edges
 from .lifecycle import RunLifecycle
-from .outcome import (
-    RunResult,
-    progress_line,
-    status_of,
-    versions,
-)
+from .outcome import RunResult, progress_line, rng_json, status_of, versions
 from .problems import Evaluation, make_problem
 from .protocols import Evaluator
-from .records import logged_evaluation, record_population, restore_population, restore_stage
-from .runlog import (
-    UNFINISHED,
-    RunReader,
-    WriterProcess,
-    refuse_in_use,
-    repair,
+from .records import (
+    has_generations,
+    record_population,
+    restore_population,
+    restore_stage,
+    resumed_attrs,
 )
+from .runlog import UNFINISHED, RunReader, WriterProcess, repair
+from .warmcache import prefill
 
 EXIT_INTERRUPTED = 75  # EX_TEMPFAIL: the run can be resumed
 
 
 class Runner(RunLifecycle):
-    """One population's run from a job, writing to ``out``.
+    """A job's run, writing to ``out``: one population, or ``[islands] count`` of them.
 
     Parameters
     ----------
     job : validated job
-    evaluator : the evaluation backend (``distga.protocols.Evaluator``)
+    evaluator : the evaluation backend (``distga.protocols.Evaluator``), or an island
+        router (``submit``/``collect``, as ``parallel.MPIRouter``)
     out : run log path
     """
 
@@ -64,255 +78,291 @@ class Runner(RunLifecycle):
         warm_logs: list[str] | None = None,
     ) -> None:
         self.job = job
-        self.problem = make_problem(job.problem_spec())
+        self.isl = job.section("islands")
+        self.k = self.isl["count"]
+        self.islands = self.k > 1  # the island layout: migrations, island attributes
+        self.problem = p = make_problem(job.problem_spec())
         self.config = job.ga_config()
         self.fitness_config = job.fitness_config()
-        self.encoding = Encoding(
-            self.problem.lower, self.problem.upper, self.config.bits_per_variable, self.config.gray
-        )
-        self.evaluator = evaluator
+        self.encoding = Encoding(p.lower, p.upper, self.config.bits_per_variable, self.config.gray)
+        routed = hasattr(evaluator, "submit")
+        self.router = evaluator if routed else LocalRouter(evaluator, self.k)
         self.out = Path(out)
-        self.quiet = quiet
-        self.overwrite = overwrite
+        self.quiet, self.overwrite = quiet, overwrite
         self.stop_requested = stop_requested
         self.print = print_fn
-        self.cache = FitnessCache(
-            job.section("cache")["scope"], self.problem.n_constraints, self.problem.n_peaks
-        )
-        self.cached = CachedEvaluation(self.cache, self._analyse)
         self.warm_logs = warm_logs or []
-        self._analyse_seconds = 0.0
-        self.stage = None
+        scope = job.section("cache")["scope"]
+        if self.isl["cache"] == "shared":
+            self.caches = [FitnessCache(scope, p.n_constraints, p.n_peaks)] * self.k
+        else:
+            self.caches = [FitnessCache(scope, p.n_constraints, p.n_peaks) for _ in range(self.k)]
+        analyse = [functools.partial(self._analyse, i) for i in range(self.k)]
+        self.cached = [CachedEvaluation(c, a) for c, a in zip(self.caches, analyse)]
+        self.stages: list[HybridStage] = []  # each island's refinement, after the GA
         if job.section("hybrid")["enabled"]:
-            self.stage = HybridStage(
-                job.hybrid_config(),
-                self.encoding,
-                self.cached,
-                self.cache.scope,
-                self._analyse,
-                stop_requested,
-                None if quiet else print_fn,
-                ga_config=self.config,
-                fitness_config=self.fitness_config,
-            )
-        self.refined = None
+            self.stages = [self._stage(i, analyse[i], scope) for i in range(self.k)]
+        self.best = self.refined = None
+        self._analyse_seconds = 0.0  # in the router since the last generation's record
 
-    def _analyse(self, designs: np.ndarray) -> Evaluation:
+    def _stage(self, i: int, analyse, scope: str) -> HybridStage:
+        return HybridStage(
+            self.job.hybrid_config(),
+            self.encoding,
+            self.cached[i],
+            scope,
+            analyse,
+            self.stop_requested,
+            None if self.quiet else self.print,
+            island=i if self.islands else None,
+            ga_config=self.config,
+            fitness_config=self.fitness_config,
+        )
+
+    # -- the analyses ----------------------------------------------------------
+    def _analyse(self, island: int, designs: np.ndarray) -> Evaluation:
+        """Island ``island``'s analysis of ``designs`` (its group of ranks, under MPI)."""
+        return self._routed(island, designs, True)[island]
+
+    def _routed(self, island: int, designs: np.ndarray | None, collect: bool) -> dict:
+        """Submit ``designs`` for ``island`` (None: nothing), then collect where asked."""
         t0 = time.perf_counter()
         try:
-            return self.evaluator.analyse(designs)
+            if designs is not None:
+                self.router.submit(island, designs)
+            return self.router.collect() if collect else {}
         finally:
             self._analyse_seconds += time.perf_counter() - t0
 
-    # -- the log ---------------------------------------------------------
-    def _attrs(self, compile_seconds: float) -> dict:
-        return {
+    def _evaluate_all(self, asked: list[tuple[np.ndarray, np.ndarray]]) -> list:
+        """Every island's evaluation of its asked genomes and designs.
+
+        With per-island caches all islands are planned and submitted before any result
+        is collected, so their analyses run at the same time on their groups. With the
+        shared cache the islands go one after another, so a design that island i
+        analysed is a hit for island i+1. Designs all known are not sent.
+        """
+        shared = self.isl["cache"] == "shared"
+        plans, results = [], {}
+        for i, (genomes, designs) in enumerate(asked):
+            plan, todo = self.cached[i].plan(genomes, designs)
+            send = todo if len(todo) or plan[0] is None else None
+            plans.append(plan)
+            if shared or i == self.k - 1:
+                results.update(self._routed(i, send, collect=True))
+            else:
+                self._routed(i, send, collect=False)
+        c = self.caches[0]
+        empty = Evaluation.concatenate([], c.n_constraints, c.n_peaks)
+        return [self.cached[i].complete(p, results.get(i, empty)) for i, p in enumerate(plans)]
+
+    # -- the log -------------------------------------------------------------------
+    def _create_log(self, writer: WriterProcess, compile_seconds: float) -> None:
+        p, r = self.problem, self.router
+        attrs = {
             "job": self.job.text(),
             "seed": self.job.seed,
-            "n_ranks": self.evaluator.n_ranks,
+            "n_ranks": r.n_ranks,
             "versions": json.dumps(versions()),
-            "mpi_library": self.evaluator.library,
-            "problem": json.dumps(self.problem.describe()),
-            "names": json.dumps(list(self.problem.names)),
+            "mpi_library": r.library,
+            "problem": json.dumps(p.describe()),
+            "names": json.dumps(list(p.names)),
             "compile_seconds": compile_seconds,
         }
-
-    def _create_log(self, writer: WriterProcess, compile_seconds: float) -> None:
-        p = self.problem
+        if self.islands:
+            attrs["island_ranks"] = json.dumps(r.island_ranks)
         writer.create(
             self.out,
-            self._attrs(compile_seconds),
-            n_islands=1,
+            attrs,
+            n_islands=self.k,
             population=self.config.population,
             genome_length=self.encoding.length,
             n_var=p.n_var,
             n_constraints=p.n_constraints,
             n_peaks=p.n_peaks,
-            n_ranks=self.evaluator.n_ranks,
+            n_ranks=r.n_ranks,
             overwrite=self.overwrite,
-            refinement_phases=PHASES if self.stage is not None else (),
+            refinement_phases=PHASES if self.stages else (),
         )
 
-    def _record(
-        self, writer, gen: Generation, rng, seconds: float, timing, master_overhead: float
-    ) -> None:
-        """Send generation ``gen`` to the run log's writer process and commit it (the
-        last generation's commit goes with the status and the close after it)."""
-        self.best = record_population(writer, 0, gen, self.cached, seconds, rng, self.best)
-        if self.stage is not None:
-            self.stage.add_generation(gen.genomes, gen.evaluation)
-        writer.append_timing(gen.generation - 1, timing, master_overhead)
-        writer.commit(gen.generation, last=gen.stop_reason is not None)
+    def _restore(self, reader: RunReader, streams) -> tuple[list, list]:
+        """Every island's last logged generation (caches, streams and hybrid archives
+        restored with it) and each island's (generation, reason) of meeting its stop rule."""
+        (rngs, mig_rng), g = streams, reader.generations
+        lasts = []
+        for i in range(self.k):
+            data = reader.resume_rows(i)
+            args = (self.cached[i], self.encoding, self.config, self.fitness_config, rngs[i])
+            lasts.append(restore_population(reader, i, *args, data))
+            if self.stages:
+                restore_stage(self.stages[i], reader, data)
+        if self.islands:
+            mig_rng.bit_generator.state = reader.migration_rng_state(g)
+            done = [tuple(d) if d else None for d in json.loads(reader.attrs["island_stops"])]
+        else:
+            done = [(g, lasts[0].stop_reason) if lasts[0].stop_reason else None]
+        best = reader.best().items()
+        self.best = {k: (np.asarray(v) if isinstance(v, np.ndarray) else v) for k, v in best}
+        return lasts, done
 
-    # -- resume ------------------------------------------------------------
-    def _restore(self, reader: RunReader, rng: np.random.Generator) -> Generation:
-        if reader.generations < 1:
-            raise ValueError(f"{reader.path}: no complete generation to resume from")
-        data = reader.resume_rows(0)
-        gen = restore_population(
-            reader, 0, self.cached, self.encoding, self.config, self.fitness_config, rng, data
-        )
-        if self.stage is not None:
-            restore_stage(self.stage, reader, data)
-        best = reader.best()
-        self.best = {
-            k: (np.asarray(v) if isinstance(v, np.ndarray) else v) for k, v in best.items()
-        }
-        return gen
+    def _record(self, writer, g: int, pops, done, migrants, seconds, streams, last) -> None:
+        """Send generation ``g`` of every island to the log's writer, and commit it (the
+        run's final commit goes with the status and the close after it)."""
+        rngs, mig_rng = streams
+        for i, pop in enumerate(pops):
+            gen, row = pop.last, (self.cached[i], seconds, rngs[i])
+            self.best = record_population(writer, i, gen, *row, self.best)
+            if self.stages:
+                self.stages[i].add_generation(gen.genomes, gen.evaluation)
+        if self.islands:
+            writer.append_migration_rng(g - 1, rng_json(mig_rng))
+            writer.append_migrations([(g, s, t, obj, gm) for s, t, gm, obj in migrants])
+            writer.set_attr("island_stops", json.dumps(done))
+        overhead, self._analyse_seconds = seconds - self._analyse_seconds, 0.0
+        writer.append_timing(g - 1, self.router.take_timing(), overhead)
+        writer.commit(g, last=last)
 
-    # -- the loop ----------------------------------------------------------
     # -- the life cycle's steps (``lifecycle.RunLifecycle``) ---------------------
     def _streams(self):
-        return np.random.default_rng(self.job.seed)
+        if self.islands:
+            return island_streams(self.job.seed, self.k)
+        return [np.random.default_rng(self.job.seed)], None
 
     def _evaluator(self):
-        return self.evaluator
+        return self.router
 
     def _made(self) -> int:
-        return self._gen.generation if self._gen is not None else 0
+        return self._g
 
-    def _open_log(self, writer: WriterProcess, resume: bool, rng, compile_seconds: float):
-        """Restore the run from its log and reopen the log (``resume``), or make it; the
-        last generation restored (None for a new run), or, where the run has nothing
-        left to do, its result."""
-        self._gen = None  # the last generation made, whatever ends the run
-        self.best = None  # a resume restores it from the log
+    def _open_log(self, writer: WriterProcess, resume: bool, streams, compile_seconds):
+        """Restore the islands from the log and reopen it (``resume``), or make it; the
+        islands' populations and each one's generation of meeting its stop rule, or,
+        where the run has nothing left to do, its result."""
+        self._g, self.best = 0, None  # the last generation made; the best design so far
+        lasts, done = [None] * self.k, [None] * self.k
         if resume and not has_generations(self.out):  # killed before its first: start again
             resume, self.overwrite = False, True
         if not resume:
-            self.prefill_cache()
+            prefill(self.caches, self.job, self.warm_logs)
             self._create_log(writer, compile_seconds)
-            return None
-        with RunReader(self.out) as reader:
-            last = self._restore(reader, rng)
-            status = reader.status
-        if last.stop_reason is not None and status not in UNFINISHED:
-            if not self.quiet:
-                self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
-            return self._result(status, last.stop_reason, last.generation, 0.0)
-        repair(self.out)
-        ev = self.evaluator
-        writer.reopen(self.out, resumed_attrs(ev.n_ranks, ev.library), ev.n_ranks)
-        if last.stop_reason is not None and self.stage is None:  # finished, not marked
-            status = status_of(last.stop_reason)
-            writer.set_status(status, last.stop_reason)
-            writer.close()
-            return self._result(status, last.stop_reason, last.generation, 0.0)
-        self._gen = last
-        return last
+        else:
+            with RunReader(self.out) as reader:
+                status, reason = reader.status, reader.attrs.get("stop_reason", "")
+                lasts, done = self._restore(reader, streams)
+                self._g = g = reader.generations
+            if status not in UNFINISHED:
+                if not self.quiet:
+                    self.print(f"{self.out}: the run is already finished ({status}); nothing to do")
+                return self._result(status, reason, g, 0.0)
+            repair(self.out)
+            r = self.router
+            attrs = resumed_attrs(r.n_ranks, r.library)
+            if self.islands:
+                attrs["island_ranks"] = json.dumps(r.island_ranks)
+            writer.reopen(self.out, attrs, r.n_ranks)
+            if self._stopping(done, g) and not self.stages:  # finished, not marked so
+                reason = run_stop_reason(done, self.isl["stop"])
+                writer.set_status(status_of(reason), reason)
+                writer.close()
+                return self._result(status_of(reason), reason, g, 0.0)
+        rngs = streams[0]
+        args = (self.config, self.encoding)
+        return [Population(*args, r, self.fitness_config, x) for r, x in zip(rngs, lasts)], done
 
-    def _generations(self, writer: WriterProcess, last, rng, compile_seconds: float):
-        """The GA's generations into the log, then the hybrid's refinement; the run's
-        status and its reason."""
+    def _generations(self, writer, state, streams, compile_seconds: float):
+        """Every island's generations into the log, then the hybrid's refinement; the
+        run's status and its reason."""
+        pops, done = state
         if not self.quiet:
-            self.print(
-                f"compile/load {compile_seconds:.2f} s on {self.evaluator.n_ranks} "
-                f"rank(s); writing {self.out}"
-            )
-        self.evaluator.take_timing()
-        improve = None
-        if self.stage is not None and self.stage.memetic:
-            self.stage.attach(writer)
-            improve = self.stage.improve
-        stream = evolve(
-            self.config,
-            self.encoding,
-            self.cached,
-            rng,
-            self.fitness_config,
-            last=last,
-            improve=improve,
-        )
-        t0 = time.perf_counter()
-        for gen in stream:
-            self._gen = gen
-            seconds = time.perf_counter() - t0
-            timing = self.evaluator.take_timing()
-            overhead = seconds - self._analyse_seconds
-            self._analyse_seconds = 0.0
-            self._record(writer, gen, rng, seconds, timing, overhead)
-            if not self.quiet:
-                self.print(progress_line(gen, self.cached.last_new, self.cached.last_hits, seconds))
-            if gen.stop_reason is None and self.stop_requested():
+            self.print(self._start_line(compile_seconds))
+        self.router.take_timing()  # the warm-up's is not a generation's
+        stopping = self._g > 0 and self._stopping(done, self._g)
+        for stage in self.stages:
+            stage.attach(writer)
+        while not stopping:
+            stopping = self._generation(writer, self._g + 1, pops, done, streams)
+            self._g += 1
+            if not stopping and self.stop_requested():
                 return "interrupted", "signal"
-            t0 = time.perf_counter()
-        gen = self._gen
-        if self.stage is not None:
-            self._refine(writer, gen)
-        return status_of(gen.stop_reason), gen.stop_reason
+        if self.stages:
+            self.best, self.refined, _ = refine_populations(
+                self.stages,
+                writer,
+                sum(c.total_new for c in self.cached),
+                self.best,
+                self.encoding,
+                self.fitness_config,
+                self._g,
+            )
+        reason = run_stop_reason(done, self.isl["stop"])
+        return status_of(reason), reason
 
-    def _refine(self, writer, gen: Generation) -> None:
-        """The hybrid's refinement after the GA's last generation ``gen``."""
-        self.best, self.refined, _ = refine_populations(
-            [self.stage],
-            writer,
-            self.cached.total_new,
-            self.best,
+    def _generation(self, writer, g: int, pops: list[Population], done: list, streams) -> bool:
+        """Generation ``g`` of every island: improved, asked, analysed, told, migrated,
+        recorded and committed; whether the run stops after it."""
+        t0 = time.perf_counter()
+        if g > 1 and self.stages and self.stages[0].memetic:
+            for pop, stage in zip(pops, self.stages):
+                pop.last = stage.improve(pop.last)
+        evaluations = self._evaluate_all([pop.ask() for pop in pops])
+        for i, (pop, ev) in enumerate(zip(pops, evaluations)):
+            if pop.tell(ev).stop_reason is not None and done[i] is None:
+                done[i] = (g, pop.last.stop_reason)
+        stopping = self._stopping(done, g)
+        migrants = []
+        if self.islands and not stopping and g % self.isl["migration_interval"] == 0:
+            migrants = self._migrate(pops, g, streams[1])
+        seconds = time.perf_counter() - t0
+        last = stopping and not self.stages
+        self._record(writer, g, pops, done, migrants, seconds, streams, last)
+        if not self.quiet:
+            self.print(self._progress(pops, migrants, seconds))
+        return stopping
+
+    def _migrate(self, pops: list[Population], g: int, mig_rng) -> list:
+        """Generation ``g``'s migrations between the islands; their records."""
+        isl = self.isl
+        edges = topology_edges(isl["topology"], self.k, self.job.seed, g, isl["edges"])
+        gens, records = migrate(
+            [pop.last for pop in pops],
+            edges,
+            isl["migrants"],
+            isl["emigrants"],
+            isl["replacement"],
+            mig_rng,
             self.encoding,
+            self.config,
             self.fitness_config,
-            gen.generation,
         )
+        for pop, gen, cached in zip(pops, gens, self.cached):
+            pop.last = gen
+            if records:  # migrants are known designs: every island's table keeps them
+                cached.cache.add_generation(gen.genomes, gen.evaluation)
+        return records
 
-    def _result(self, status, reason, generations, seconds) -> RunResult:
+    def _stopping(self, done: list, g: int) -> bool:
+        """Whether the run stops after generation ``g``."""
+        met = any(done) if self.isl["stop"] == "any" else all(done)
+        return met or g >= self.config.max_generations
+
+    def _start_line(self, compile_seconds: float) -> str:
+        r, loaded = self.router, f"compile/load {compile_seconds:.2f} s"
+        if not self.islands:
+            return f"{loaded} on {r.n_ranks} rank(s); writing {self.out}"
+        where = f"{self.k} islands on {r.n_ranks} rank(s) {r.island_ranks}"
+        return f"{loaded}; {where}; writing {self.out}"
+
+    def _progress(self, pops: list[Population], migrants: list, seconds: float) -> str:
+        b = max(range(self.k), key=lambda i: pops[i].last.fitness[pops[i].last.best_index])
+        new, hits = sum(c.last_new for c in self.cached), sum(c.last_hits for c in self.cached)
+        line = progress_line(pops[b].last, new, hits, seconds)
+        if not self.islands:
+            return line
+        return line + f"  island {b}" + (f"  migrants {len(migrants)}" if migrants else "")
+
+    def _result(self, status: str, reason: str, g: int, seconds: float) -> RunResult:
+        ran = [s for s in self.stages if s.ran]  # the last to run counts the run's analyses
+        analyses = ran[-1].total if ran else sum(c.total_new for c in self.cached)
         return RunResult(
-            status,
-            reason,
-            generations,
-            self.best or {},
-            self.stage.total
-            if self.stage is not None and self.stage.ran
-            else self.cached.total_new,
-            seconds,
-            self.out,
-            self.problem.names,
+            status, reason, g, self.best or {}, analyses, seconds, self.out, self.problem.names
         )
-
-    def prefill_cache(self) -> None:
-        prefill([self.cache], self.job, self.warm_logs)
-
-
-def prefill(caches: list[FitnessCache], job: Job, paths) -> None:
-    """Fill each of ``caches`` (one object listed twice is filled once) from earlier
-    runs' logs of the same problem and encoding (``--warm-cache``): every design their
-    logs hold, from every population (an island's design that a migrant displaced
-    before it was logged is not among them)."""
-    distinct = list({id(c): c for c in caches}.values())
-    for path in paths:
-        check_warm_log(job, path)
-        with RunReader(path) as r:
-            for isl in range(r.n_islands):
-                d = r.population(isl)
-                for i in range(r.generations):
-                    for cache in distinct:
-                        cache.add_generation(d["genomes"][i], logged_evaluation(d, i))
-
-
-def check_warm_log(job: Job, path) -> None:
-    """Raise ``ValueError`` unless the run log at ``path`` can warm ``job``'s cache: the
-    same problem and encoding, and a cache of scope ``run``."""
-    if job.section("cache")["scope"] != "run":
-        raise ValueError('--warm-cache needs cache.scope = "run"')
-    with RunReader(path) as r:
-        other = job_from_text(r.job, stored=True)
-        r.check_sums()  # a corrupted log would warm the cache with wrong results
-    theirs = (other.problem_spec(), other.ga_config().bits_per_variable, other.ga_config().gray)
-    mine = (job.problem_spec(), job.ga_config().bits_per_variable, job.ga_config().gray)
-    if theirs != mine:
-        raise ValueError(
-            f"--warm-cache {path}: a different problem or encoding "
-            f"({theirs[0]}, bits {theirs[1]}, gray {theirs[2]}; this job: {mine[0]}, "
-            f"bits {mine[1]}, gray {mine[2]})"
-        )
-
-
-def resumed_attrs(n_ranks: int, library: str) -> dict:
-    """The root attributes a resumed run sets: the ranks and the MPI it goes on with."""
-    return {"n_ranks": n_ranks, "mpi_library": library}
-
-
-def has_generations(path) -> bool:
-    """Whether the run log at ``path`` holds a complete generation to resume from; a log
-    that another run writes is refused (``LogInUse``) before it is read."""
-    refuse_in_use(path)
-    with RunReader(path) as reader:
-        return reader.generations > 0

@@ -1,6 +1,6 @@
 """A generation in the run log and back: the row a population's generation writes, the
 best design it may improve, and the state a resume restores from the logged rows (the
-cache rebuilt, the RNG stream, the hybrid's archive). Both runners use them."""
+cache rebuilt, the RNG stream, the hybrid's archive)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from .cache import CachedEvaluation
 from .ga import Encoding, Generation, assess
 from .hybrid_stage import HybridStage
 from .problems import Evaluation
-from .runlog import RunReader
+from .runlog import RunReader, refuse_in_use
 from .runlog.layout import pack_rng_state
 
 # a resume rebuilds its cache from this many logged generations a call
@@ -137,3 +137,16 @@ def improved_best(gen: Generation, best: dict | None, island: int) -> dict | Non
 def best_candidate(gen: Generation) -> int:
     """The generation's best design: the fittest feasible one, else the fittest."""
     return gen.best_feasible_index if gen.best_feasible_index >= 0 else gen.best_index
+
+
+def resumed_attrs(n_ranks: int, library: str) -> dict:
+    """The root attributes a resumed run sets: the ranks and the MPI it goes on with."""
+    return {"n_ranks": n_ranks, "mpi_library": library}
+
+
+def has_generations(path) -> bool:
+    """Whether the run log at ``path`` holds a complete generation to resume from; a log
+    that another run writes is refused (``LogInUse``) before it is read."""
+    refuse_in_use(path)
+    with RunReader(path) as reader:
+        return reader.generations > 0

@@ -151,7 +151,7 @@ def _prepare(args) -> tuple:
         raise UsageError(str(e)) from None
     if Path(args.job).exists() and out.exists() and Path(args.job).samefile(out):
         raise UsageError(f"--out {out}: is the job file {args.job}")
-    from .driver import check_warm_log
+    from .warmcache import check_warm_log
 
     for w in args.warm_cache:
         try:

@@ -7,6 +7,7 @@ from distga.ga import (
     Encoding,
     FitnessConfig,
     GAConfig,
+    Population,
     bit_flip_mutation,
     evolve,
     linear_rank_probabilities,
@@ -166,6 +167,29 @@ def test_evolve_is_reproducible_and_stops():
     assert not np.array_equal(run(4)[1].genomes, a[1].genomes)
     best = [g.evaluation.objective[g.best_index] for g in a]
     assert best[-1] < best[0]
+
+
+def test_population_ask_tell_is_the_evolve_loop():
+    """A ``Population`` stepped by hand (ask, evaluate, tell) draws and assesses exactly
+    what ``evolve`` yields; a ``last`` replaced between steps is what the next ask breeds."""
+    prob = AnalyticProblem(4)
+    enc = Encoding(prob.lower, prob.upper, 6)
+    cfg = GAConfig(population=16, max_generations=8, stop_share=1.0)
+    ref = list(evolve(cfg, enc, lambda g, x: prob.evaluate(x), np.random.default_rng(5)))
+    pop = Population(cfg, enc, np.random.default_rng(5))
+    with pytest.raises(RuntimeError, match="before ask"):
+        pop.tell(prob.evaluate(enc.decode(enc.random(np.random.default_rng(0), 16))))
+    mine = []
+    while not pop.stopped:
+        genomes, designs = pop.ask()
+        assert np.array_equal(designs, enc.decode(genomes))
+        mine.append(pop.tell(prob.evaluate(designs)))
+    assert [g.generation for g in mine] == list(range(1, 9)) and mine[-1].stop_reason
+    for a, b in zip(ref, mine):
+        assert np.array_equal(a.genomes, b.genomes) and np.array_equal(a.fitness, b.fitness)
+    swapped = Population(cfg, enc, np.random.default_rng(1), last=ref[2])
+    other = Population(cfg, enc, np.random.default_rng(1), last=ref[3])
+    assert not np.array_equal(swapped.ask()[0], other.ask()[0])
 
 
 def test_elitism_keeps_the_best():

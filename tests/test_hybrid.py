@@ -282,10 +282,9 @@ def island_reference(tmp_path_factory, island_job):
 
 def _island_runner(job, out, stop=lambda: False):
     from distga.evaluators.router import LocalRouter
-    from distga.islands import IslandRunner
 
     ev = SerialEvaluator(make_problem(job.problem_spec()))
-    return IslandRunner(job, LocalRouter(ev, 2), out, quiet=True, stop_requested=stop)
+    return Runner(job, LocalRouter(ev, 2), out, quiet=True, stop_requested=stop)
 
 
 @pytest.mark.slow

@@ -16,7 +16,14 @@ class LocalRouter:
         self.library = evaluator.library
         self.island_ranks = [[0]] * n_islands
         self._pending: dict[int, np.ndarray] = {}
-        self.stop_requested = None
+
+    @property
+    def stop_requested(self):
+        return self.evaluator.stop_requested
+
+    @stop_requested.setter
+    def stop_requested(self, stop) -> None:  # the run's stop flag reaches the evaluator
+        self.evaluator.stop_requested = stop
 
     def warm_up(self) -> float:
         return self.evaluator.warm_up()
@@ -33,4 +40,4 @@ class LocalRouter:
         return self.evaluator.take_timing()
 
     def close(self, exit_code: int = 0) -> None:
-        self.evaluator.close()
+        self.evaluator.close(exit_code)

@@ -13,7 +13,8 @@ Pseudocode of ``evolve``::
     stop when the best-fitness design makes up >= stop_share of a generation,
     or its objective reaches target_objective (feasible), or max_generations
 
-The GA knows nothing of MPI, caches or files: it calls ``evaluate(genomes)``,
+The GA knows nothing of MPI, caches or files. A ``Population`` is its ask/tell step;
+``evolve`` loops it, calling ``evaluate(genomes, designs)``,
 which returns the ``Evaluation`` of every row, and yields plain records.
 """
 
@@ -231,6 +232,55 @@ def warm_up(config: GAConfig, encoding: Encoding, fitness_config: FitnessConfig)
     breed(g.genomes, g.fitness, rng, small)
 
 
+class Population:
+    """One population's GA as ask/tell steps: ``ask()`` gives the genomes (and their
+    designs) to evaluate, ``tell(evaluation)`` assesses them as the next generation.
+
+    The first ``ask`` draws a random population; every later one breeds from ``last``,
+    which an orchestrator may replace between steps (a memetic step, migrants). ``rng``
+    is the population's own stream: a resume restores it and passes ``last``.
+    """
+
+    def __init__(
+        self,
+        config: GAConfig,
+        encoding: Encoding,
+        rng: np.random.Generator,
+        fitness_config: FitnessConfig = DEFAULT_FITNESS,
+        last: Generation | None = None,
+    ) -> None:
+        self.config, self.encoding, self.rng = config, encoding, rng
+        self.fitness_config = fitness_config
+        self.last = last
+        self.asked: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def stopped(self) -> bool:
+        """Whether the last generation met the GA's stop rule."""
+        return self.last is not None and self.last.stop_reason is not None
+
+    def ask(self) -> tuple[np.ndarray, np.ndarray]:
+        """The next generation's genomes (P, L) and their designs (P, n_var)."""
+        c = self.config
+        if self.last is None:
+            genomes = self.encoding.random(self.rng, c.population)
+        else:
+            genomes = breed(self.last.genomes, self.last.fitness, self.rng, c)
+        self.asked = genomes, self.encoding.decode(genomes)
+        return self.asked
+
+    def tell(self, evaluation) -> Generation:
+        """The asked genomes with their ``evaluation``, assessed: the new ``last``."""
+        if self.asked is None:
+            raise RuntimeError("Population.tell before ask")
+        (genomes, designs), self.asked = self.asked, None
+        g = 1 if self.last is None else self.last.generation + 1
+        self.last = assess(
+            g, genomes, self.encoding, evaluation, self.config, self.fitness_config, designs
+        )
+        return self.last
+
+
 def evolve(
     config: GAConfig,
     encoding: Encoding,
@@ -240,7 +290,8 @@ def evolve(
     last: Generation | None = None,
     improve: Callable[[Generation], Generation] | None = None,
 ) -> Iterator[Generation]:
-    """Yield evaluated generations until a stop rule fires (module docstring).
+    """Yield evaluated generations until a stop rule fires (module docstring): a
+    ``Population``'s ask/tell steps in a loop.
 
     ``evaluate(genomes, designs)`` returns the ``Evaluation`` of every row.
     ``last`` resumes after a recorded generation; ``rng`` must then be in the
@@ -248,29 +299,10 @@ def evolve(
     where given, is the population bred from, for each yielded generation that does
     not stop the run (a memetic step).
     """
+    pop = Population(config, encoding, rng, fitness_config, last)
     if last is None:
-        genomes = encoding.random(rng, config.population)
-        last = assess(
-            1,
-            genomes,
-            encoding,
-            evaluate(genomes, encoding.decode(genomes)),
-            config,
-            fitness_config,
-        )
-        yield last
-    while last.stop_reason is None:
+        yield pop.tell(evaluate(*pop.ask()))
+    while not pop.stopped:
         if improve is not None:
-            last = improve(last)
-        genomes = breed(last.genomes, last.fitness, rng, config)
-        designs = encoding.decode(genomes)
-        last = assess(
-            last.generation + 1,
-            genomes,
-            encoding,
-            evaluate(genomes, designs),
-            config,
-            fitness_config,
-            designs,
-        )
-        yield last
+            pop.last = improve(pop.last)
+        yield pop.tell(evaluate(*pop.ask()))

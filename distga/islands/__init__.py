@@ -1,7 +1,6 @@
-"""The island model: pure migration logic and the lockstep island runner.
-
-The runner is imported when first asked for, so that the job schema can read the
-topology and policy registries of ``migration`` without importing the driver.
+"""The island model's pure parts: migration, its topologies and policies, the islands'
+streams and their stop rule. The run engine (``distga.driver.Runner``) runs islands as
+it runs one population (an archipelago of one).
 """
 
 from .migration import (
@@ -21,7 +20,6 @@ __all__ = [
     "EMIGRANTS",
     "REPLACEMENTS",
     "TOPOLOGIES",
-    "IslandRunner",
     "Migrants",
     "choose_emigrants",
     "island_streams",
@@ -31,13 +29,3 @@ __all__ = [
     "replacement_slots",
     "topology_edges",
 ]
-
-_LAZY = ("IslandRunner",)
-
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        from . import runner
-
-        return getattr(runner, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

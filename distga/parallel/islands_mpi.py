@@ -1,6 +1,6 @@
 """Island groups over MPI: the world splits into one group of ranks per island.
 
-World rank 0 runs every island's GA (``IslandRunner``) and leads the first
+World rank 0 runs every island's GA (``distga.driver.Runner``) and leads the first
 group; the first rank of every other group leads it. Island ``i``'s designs
 go from rank 0 to its group's leader, which spreads them over its group with the
 same ``MasterWorkerEvaluator`` as a single-population run, and sends the results
