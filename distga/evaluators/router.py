@@ -15,7 +15,7 @@ class LocalRouter:
         self.n_ranks = evaluator.n_ranks
         self.library = evaluator.library
         self.island_ranks = [[0]] * n_islands
-        self._pending: dict[int, np.ndarray] = {}
+        self._submitted: dict[int, np.ndarray] = {}
 
     @property
     def stop_requested(self):
@@ -29,11 +29,11 @@ class LocalRouter:
         return self.evaluator.warm_up()
 
     def submit(self, island: int, designs: np.ndarray) -> None:
-        self._pending[island] = designs
+        self._submitted[island] = designs
 
     def collect(self) -> dict[int, Evaluation]:
-        out = {i: self.evaluator.analyse(d) for i, d in self._pending.items()}
-        self._pending = {}
+        out = {i: self.evaluator.analyse(d) for i, d in self._submitted.items()}
+        self._submitted = {}
         return out
 
     def take_timing(self):
