@@ -51,6 +51,35 @@ def test_grid_search_reaches_the_grid_optimum_and_puts_feasibility_first():
     assert (out[0][2] <= 0).all()
 
 
+def _ridge(L):
+    """A valley across the axes: f falls along L1 = 2 L0 + 28, and every single-variable
+    move off it costs more than the valley gains (only a pair move (1, 2) pays)."""
+    L = np.asarray(L, float)
+    f = 10 * np.abs(L[:, 1] - 2 * L[:, 0] - 28) - L[:, 0]
+    return SimpleNamespace(objective=f, constraints=np.zeros((len(L), 1)) - 1)
+
+
+def test_pattern_moves_follow_a_valley_across_the_axes():
+    start = np.array([1, 30])
+    e = _ridge(start[None])
+    value = [(e.objective[0], e.constraints[0])]
+    batches = []
+
+    def counted(L):
+        batches.append(len(L))
+        return _ridge(L)
+
+    singles = grid_search([start], value, 64, 3, 50, _ridge)
+    assert singles[0][0].tolist() == [1, 30]  # no single move pays
+    slow = grid_search([start], value, 64, 1, 50, counted, pairs=2)
+    steps_without = len(batches)
+    batches.clear()
+    fast = grid_search([start], value, 64, 1, 50, counted, pairs=2, pattern=True)
+    assert slow[0][0].tolist() == fast[0][0].tolist() == [17, 62]  # the valley's end
+    assert len(batches) < steps_without / 2
+    assert 4 in batches  # a pattern sweep: the four multiples of the last move
+
+
 def test_neighbourhood_stays_on_the_grid_and_pairs_move_two_variables():
     n = neighbourhood(np.array([0, 63]), 64, 2)
     assert n.tolist() == [[1, 63], [2, 63], [0, 61], [0, 62]]

@@ -5,9 +5,15 @@ Pseudocode of ``grid_search``::
     current <- the starts (distinct level vectors)
     repeat up to max_steps times, while some start still improves:
         batch <- for every active start, each variable moved by -radius..+radius levels
+                 (with pattern: a start whose last sweep moved it by d tries only
+                 current + m d, m = 1, 2, 4, 8, and its whole neighbourhood again
+                 once that fails)
         evaluate the batch (one call: spread over the ranks, through the cache)
-        each start moves to its best neighbour if that beats it (feasibility first,
+        each start moves to its best candidate if that beats it (feasibility first,
         then objective), else it stops
+
+The pattern moves follow a valley that runs across the grid's axes (two variables that
+must move together, at a ratio no single move has) in a few small batches.
 """
 
 from __future__ import annotations
@@ -52,6 +58,7 @@ def grid_search(
     evaluate: Callable[[np.ndarray], object],
     pairs: int = 0,
     fits: Callable[[int], bool] | None = None,
+    pattern: bool = False,
 ) -> list[tuple[np.ndarray, float, np.ndarray]]:
     """Descend from each start (level vectors) to a local optimum of the grid
     (module docstring); ``start_values`` are the starts' (objective, constraints);
@@ -62,25 +69,45 @@ def grid_search(
         (np.asarray(s, np.int64), float(f), np.asarray(g))
         for s, (f, g) in zip(starts, start_values)
     ]
+    moves: list[np.ndarray | None] = [None] * len(cur)  # a start's paying pattern move
     active = list(range(len(cur)))
     for _ in range(max_steps):
         if not active:
             break
-        parts = [neighbourhood(cur[c][0], n_levels, radius, pairs) for c in active]
+        parts = [
+            pattern_points(cur[c][0], moves[c], n_levels)
+            if moves[c] is not None
+            else neighbourhood(cur[c][0], n_levels, radius, pairs)
+            for c in active
+        ]
         batch = np.vstack(parts)
         if fits is not None and not fits(len(batch)):
             break
-        e = evaluate(batch)
-        f, g = np.asarray(e.objective), np.asarray(e.constraints)
+        f = g = None
+        if len(batch):
+            e = evaluate(batch)
+            f, g = np.asarray(e.objective), np.asarray(e.constraints)
         still, at = [], 0
         for c, part in zip(active, parts):
             sl = slice(at, at + len(part))
             at += len(part)
-            if not len(part):
-                continue
-            b = at - len(part) + int(rank(f[sl], g[sl])[0])
-            if better(f[b], g[b], cur[c][1], cur[c][2]):
+            b = sl.start + int(rank(f[sl], g[sl])[0]) if len(part) else None
+            if b is not None and better(f[b], g[b], cur[c][1], cur[c][2]):
+                if pattern and moves[c] is None:
+                    moves[c] = batch[b] - cur[c][0]
                 cur[c] = (batch[b].copy(), float(f[b]), g[b].copy())
+                still.append(c)
+            elif moves[c] is not None:  # the pattern stopped paying: the neighbourhood again
+                moves[c] = None
                 still.append(c)
         active = still
     return cur
+
+
+PATTERN_STEPS = (1, 2, 4, 8)
+
+
+def pattern_points(levels: np.ndarray, move: np.ndarray, n_levels: int) -> np.ndarray:
+    """``levels + m * move`` for m in ``PATTERN_STEPS``, those inside 0..n_levels-1."""
+    q = levels[None] + np.array(PATTERN_STEPS)[:, None] * move[None]
+    return q[((q >= 0) & (q < n_levels)).all(axis=1)]

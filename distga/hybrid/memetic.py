@@ -90,6 +90,7 @@ def improve(
         batch,
         config.grid_pairs,
         fits,
+        config.grid_pattern,
     )
     won = [
         (start, new)

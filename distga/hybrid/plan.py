@@ -6,8 +6,9 @@ Pseudocode of ``refine``::
     grid    <- grid_search from each elite                        # phase "grid"
     for each distinct grid result, best first, while evaluations remain:
         refined <- slsqp_refine from it, off the grid              # phase "continuous"
-    grid    <- grid_search from the best of the grid points nearest the SLSQP iterates
-               and the corners of the refined design's cell (one batch) # phase "regrid"
+    grid    <- grid_search (moving pairs of variables too) from the best of the grid
+               points nearest the SLSQP iterates and the corners of the refined
+               design's cell (one batch)                                # phase "regrid"
     return the best grid design and the best refined design (feasibility first)
 """
 
@@ -45,6 +46,7 @@ class HybridConfig:
     min_distance: int = 16
     grid_radius: int = 3
     grid_pairs: int = 0
+    grid_pattern: bool = True
     grid_steps: int = 50
     grid_evaluations: int = 1000
     continuous: bool = True
@@ -55,6 +57,7 @@ class HybridConfig:
     evaluations: int = 2000
     regrid: bool = True
     regrid_steps: int = 10
+    regrid_pairs: int = 2
     memetic_every: int = 0
     memetic_stagnation: int = 0
     memetic_elites: int = 2
@@ -70,6 +73,8 @@ class HybridConfig:
         "min_distance": "an integer >= 0: levels apart, in some variable, for distinct elites",
         "grid_radius": "an integer >= 1: each variable moved by 1..radius levels",
         "grid_pairs": "an integer >= 0: pairs of variables moved by 1..pairs levels (0: none)",
+        "grid_pattern": "true or false: after a move that pays, try it again 1, 2, 4 and 8 "
+        "times over before the whole neighbourhood",
         "grid_steps": "an integer >= 0: sweeps of the grid search at most",
         "grid_evaluations": "an integer >= 0: designs the grid phase may ask for",
         "continuous": "true or false: refine off the grid with SLSQP",
@@ -80,6 +85,8 @@ class HybridConfig:
         "evaluations": "an integer >= 0: designs the grid and continuous phases ask for in all",
         "regrid": "true or false: search the grid again near the refined designs",
         "regrid_steps": "an integer >= 0: sweeps of that search at most",
+        "regrid_pairs": "an integer >= 0: pairs of variables moved by 1..pairs levels in "
+        "that search (0: none)",
         "memetic_every": "an integer >= 0: a memetic step every that many generations (0: none)",
         "memetic_stagnation": "an integer >= 0: a memetic step after that many generations "
         "without a better design (0: none)",
@@ -171,7 +178,7 @@ def refine(
         ev = batch(phase)
         return lambda L: ev(grid.values(L), L)
 
-    def search(starts, values, phase, steps, cap=None):
+    def search(starts, values, phase, steps, cap=None, pairs=config.grid_pairs):
         fits = None if cap is None else (lambda k: asked[0] + k <= cap)
         return grid_search(
             starts,
@@ -180,8 +187,9 @@ def refine(
             config.grid_radius,
             steps,
             on_grid(phase),
-            config.grid_pairs,
+            pairs,
             fits,
+            config.grid_pattern,
         )
 
     found = search(
@@ -196,7 +204,7 @@ def refine(
         refined = _continuous(found, grid, config, batch("continuous"), lambda: asked[0], path)
     if refined is not None and config.regrid:  # outside the evaluations
         start, value = _regrid_start(grid, refined[0], path, on_grid("regrid"))
-        found += search([start], [value], "regrid", config.regrid_steps)
+        found += search([start], [value], "regrid", config.regrid_steps, None, config.regrid_pairs)
     best = None
     for L, f, g in found:
         if best is None or better(f, g, best[2], best[3]):
