@@ -153,8 +153,10 @@ def test_refine_keeps_to_its_evaluations_and_is_deterministic():
     b, _ = _suspension_refine(cfg, starts)
     assert np.array_equal(a.refined[0], b.refined[0]) and a.grid[0].tolist() == b.grid[0].tolist()
     assert a.refined[1] <= a.grid[2] + 1e-12 or not (a.grid[3] <= 0).all()
-    # the grid phase and the continuous phase stop at their caps (the regrid is apart)
-    assert sum(asked) <= cfg.evaluations + 2**8 + cfg.regrid_steps * 48 + 9
+    # the grid phase and the continuous phase stop at their caps (the regrid is apart:
+    # its first batch, 2^8 cell corners and 9 iterates at most, then its sweeps)
+    sweep = 8 * 2 * cfg.grid_radius + 28 * (2 * cfg.regrid_pairs) ** 2
+    assert sum(asked) <= cfg.evaluations + 2**8 + 9 + cfg.regrid_steps * sweep
 
 
 def _run(tmp_path, name, *extra, ranks=None, seed=3):
@@ -560,9 +562,13 @@ def test_island_memetic_steps_run_per_island_and_resume_mid_step(tmp_path, job_f
         (i, g) for i in (0, 1) for g in (4, 8)
     }
 
-    def stop():  # once a generation, once a batch (two a step): in island 1's first step
+    first = mem & (rows["generation"] == 4)
+    batches = [len(set(rows["step"][first & (rows["island"] == i)])) for i in (0, 1)]
+    assert batches[1] >= 2  # so that a stop can come in the middle of island 1's step
+
+    def stop():  # once a generation, once a batch: after island 1's first batch
         calls.append(1)
-        return len(calls) >= 8
+        return len(calls) >= 4 + batches[0] + 2
 
     assert _island_runner(load_job(job), out, stop).run().status == "interrupted"
     with RunReader(out) as r:
