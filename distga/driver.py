@@ -143,18 +143,21 @@ class Runner(RunLifecycle):
         analysed is a hit for island i+1. Designs all known are not sent.
         """
         shared = self.isl["cache"] == "shared"
-        plans, results = [], {}
+        c = self.caches[0]
+        empty = Evaluation.concatenate([], c.n_constraints, c.n_peaks)
+        plans, out = [], [None] * self.k
         for i, (genomes, designs) in enumerate(asked):
             plan, todo = self.cached[i].plan(genomes, designs)
             send = todo if len(todo) or plan[0] is None else None
             plans.append(plan)
-            if shared or i == self.k - 1:
-                results.update(self._routed(i, send, collect=True))
+            if shared:  # complete before the next island plans: its hits include these
+                out[i] = self.cached[i].complete(plan, self._routed(i, send, True).get(i, empty))
             else:
                 self._routed(i, send, collect=False)
-        c = self.caches[0]
-        empty = Evaluation.concatenate([], c.n_constraints, c.n_peaks)
-        return [self.cached[i].complete(p, results.get(i, empty)) for i, p in enumerate(plans)]
+        if not shared:
+            results = self._routed(0, None, collect=True)
+            out = [self.cached[i].complete(p, results.get(i, empty)) for i, p in enumerate(plans)]
+        return out
 
     # -- the log -------------------------------------------------------------------
     def _create_log(self, writer: WriterProcess, compile_seconds: float) -> None:

@@ -141,6 +141,31 @@ def test_a_job_of_one_island_runs_as_the_single_population_run(tmp_path, job_fil
             assert np.array_equal(a[f"best/{k}"], b[f"best/{k}"]), k
 
 
+@pytest.mark.parametrize("cache", ["shared", "island"])
+def test_a_shared_cache_analyses_each_design_once_across_islands(tmp_path, job_file, cache):
+    """With ``islands.cache = "shared"`` (scope run) a design is analysed once in the whole
+    run, whichever island meets it first, within a generation too: the run's analyses are
+    the distinct designs its islands logged (no migration: every analysed design is
+    logged). Per-island caches analyse a design once per island that meets it."""
+    job = {
+        "problem": {"kind": "analytic", "n_var": 3},
+        "ga": {"population": 16, "bits_per_variable": 2, "max_generations": 5, "stop_share": 1},
+        "islands": {"count": 3, "cache": cache, "migration_interval": 1000},
+    }
+    out = tmp_path / "s.h5"
+    assert main(["run", str(job_file(job, base=None)), "--out", str(out), "--quiet"]) == 0
+    with RunReader(out) as r:
+        pops = [r.population(i) for i in range(3)]
+    per_island = [
+        {g.tobytes() for g in p["genomes"].reshape(-1, p["genomes"].shape[-1])} for p in pops
+    ]
+    analysed = [int(p["new_analyses"].sum()) for p in pops]
+    if cache == "shared":
+        assert sum(analysed) == len(set().union(*per_island)) < sum(map(len, per_island))
+    else:
+        assert analysed == [len(x) for x in per_island]
+
+
 def test_island_stop_rules_are_recorded(tmp_path, job_file):
     out = tmp_path / "s.h5"
     job = job_file({"ga": {"population": 20}, "islands": {"stop": "any"}}, base="islands-ring")
