@@ -155,8 +155,26 @@ def test_refine_keeps_to_its_evaluations_and_is_deterministic():
     assert a.refined[1] <= a.grid[2] + 1e-12 or not (a.grid[3] <= 0).all()
     # the grid phase and the continuous phase stop at their caps (the regrid is apart:
     # its first batch, 2^8 cell corners and 9 iterates at most, then its sweeps)
-    sweep = 8 * 2 * cfg.grid_radius + 28 * (2 * cfg.regrid_pairs) ** 2
+    pairs = cfg.grid_pairs if cfg.regrid_pairs < 0 else cfg.regrid_pairs
+    sweep = 8 * 2 * cfg.grid_radius + 28 * (2 * pairs) ** 2
     assert sum(asked) <= cfg.evaluations + 2**8 + 9 + cfg.regrid_steps * sweep
+
+
+def test_a_job_without_the_pattern_keys_refines_as_before_them():
+    """Logs made before ``grid_pattern`` and ``regrid_pairs`` existed resume with their
+    stored jobs: by default there are no pattern moves and the regrid moves pairs as
+    ``grid_pairs`` says; ``regrid_pairs`` below -1 is refused, naming the key."""
+    starts = [[10, 8, 17, 6, 35, 16, 5, 40], [0, 1, 40, 0, 62, 2, 0, 32]]  # the first improves
+    base = dict(enabled=True, elites=2, evaluations=400, grid_evaluations=300, grid_pairs=0)
+    default, asked = _suspension_refine(HybridConfig(**base), starts)
+    explicit, asked_explicit = _suspension_refine(
+        HybridConfig(**base, grid_pattern=False, regrid_pairs=0), starts
+    )
+    assert asked == asked_explicit and default.grid[0].tolist() == explicit.grid[0].tolist()
+    _, asked_pattern = _suspension_refine(HybridConfig(**base, grid_pattern=True), starts)
+    assert asked_pattern != asked
+    with pytest.raises(ValueError, match="hybrid.regrid_pairs"):
+        HybridConfig(regrid_pairs=-2)
 
 
 def _run(tmp_path, name, *extra, ranks=None, seed=3):

@@ -46,7 +46,7 @@ class HybridConfig:
     min_distance: int = 16
     grid_radius: int = 3
     grid_pairs: int = 0
-    grid_pattern: bool = True
+    grid_pattern: bool = False
     grid_steps: int = 50
     grid_evaluations: int = 1000
     continuous: bool = True
@@ -57,7 +57,7 @@ class HybridConfig:
     evaluations: int = 2000
     regrid: bool = True
     regrid_steps: int = 10
-    regrid_pairs: int = 2
+    regrid_pairs: int = -1
     memetic_every: int = 0
     memetic_stagnation: int = 0
     memetic_elites: int = 2
@@ -85,8 +85,8 @@ class HybridConfig:
         "evaluations": "an integer >= 0: designs the grid and continuous phases ask for in all",
         "regrid": "true or false: search the grid again near the refined designs",
         "regrid_steps": "an integer >= 0: sweeps of that search at most",
-        "regrid_pairs": "an integer >= 0: pairs of variables moved by 1..pairs levels in "
-        "that search (0: none)",
+        "regrid_pairs": "an integer >= -1: pairs of variables moved by 1..pairs levels in "
+        "that search (0: none; -1: as grid_pairs)",
         "memetic_every": "an integer >= 0: a memetic step every that many generations (0: none)",
         "memetic_stagnation": "an integer >= 0: a memetic step after that many generations "
         "without a better design (0: none)",
@@ -116,9 +116,9 @@ class HybridConfig:
                 v = float(v)
             if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
                 bad(f.name, self.ALLOWED[f.name], v)
-            if kind is int and v < (
-                1 if f.name in ("elites", "grid_radius", "max_iterations", "memetic_elites") else 0
-            ):
+            least = {"elites": 1, "grid_radius": 1, "max_iterations": 1, "memetic_elites": 1}
+            least["regrid_pairs"] = -1  # -1: as grid_pairs
+            if kind is int and v < least.get(f.name, 0):
                 bad(f.name, self.ALLOWED[f.name], v)
         if self.reentry not in self.REENTRIES:
             bad("reentry", self.ALLOWED["reentry"], self.reentry)
@@ -204,7 +204,8 @@ def refine(
         refined = _continuous(found, grid, config, batch("continuous"), lambda: asked[0], path)
     if refined is not None and config.regrid:  # outside the evaluations
         start, value = _regrid_start(grid, refined[0], path, on_grid("regrid"))
-        found += search([start], [value], "regrid", config.regrid_steps, None, config.regrid_pairs)
+        pairs = config.grid_pairs if config.regrid_pairs < 0 else config.regrid_pairs
+        found += search([start], [value], "regrid", config.regrid_steps, None, pairs)
     best = None
     for L, f, g in found:
         if best is None or better(f, g, best[2], best[3]):
