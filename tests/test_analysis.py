@@ -2,6 +2,7 @@
 
 import ast
 import csv
+import json
 import signal
 import subprocess
 import sys
@@ -519,13 +520,47 @@ def without_matplotlib(name, *args, cwd):
     )
 
 
+# every figure script in one process (one interpreter's start, not seven), each in a
+# folder of its own: {name: [exit code, stderr]} as JSON on stdout
+EACH_WITHOUT_MATPLOTLIB = """
+import contextlib, io, json, os, runpy, sys
+sys.modules["matplotlib"] = None
+sys.path.insert(0, sys.argv[1])
+out = {}
+for name, folder, *args in json.loads(sys.argv[2]):
+    os.chdir(folder)
+    sys.argv = [os.path.join(sys.path[0], name + ".py"), *args]
+    err, code = io.StringIO(), 0
+    with contextlib.redirect_stderr(err):
+        try:
+            runpy.run_path(sys.argv[0], run_name="__main__")
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else 1
+    out[name] = [code, err.getvalue()]
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def figure_scripts_without_matplotlib(tmp_path_factory):
+    """Each figure script's (folder, exit code, stderr), run as if matplotlib were missing."""
+    folders = {name: tmp_path_factory.mktemp(name) for name in FIGURE_SCRIPTS}
+    jobs = [[n, str(f), *FIGURE_SCRIPTS[n], "--out", str(f / "out")] for n, f in folders.items()]
+    cmd = [sys.executable, "-c", EACH_WITHOUT_MATPLOTLIB, str(ANALYSIS), json.dumps(jobs)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    return {n: (folders[n], *r) for n, r in json.loads(p.stdout.splitlines()[-1]).items()}
+
+
 @pytest.mark.parametrize("name", sorted(FIGURE_SCRIPTS))
-def test_a_figure_script_without_matplotlib_says_how_to_install_it(tmp_path, name):
-    p = without_matplotlib(name, *FIGURE_SCRIPTS[name], "--out", tmp_path / "out", cwd=tmp_path)
-    assert p.returncode == 2, p.stderr
-    assert p.stderr.startswith("error:") and len(p.stderr.splitlines()) == 1, p.stderr
-    assert "matplotlib" in p.stderr and "pip install -e '.[plots]'" in p.stderr
-    assert list(tmp_path.iterdir()) == []  # said before any run or output folder is made
+def test_a_figure_script_without_matplotlib_says_how_to_install_it(
+    figure_scripts_without_matplotlib, name
+):
+    folder, code, stderr = figure_scripts_without_matplotlib[name]
+    assert code == 2, stderr
+    assert stderr.startswith("error:") and len(stderr.splitlines()) == 1, stderr
+    assert "matplotlib" in stderr and "pip install -e '.[plots]'" in stderr
+    assert list(folder.iterdir()) == []  # said before any run or output folder is made
 
 
 @pytest.mark.slow
