@@ -124,7 +124,10 @@ def test_paper_run_sbatch_is_signalled_requeued_and_resumed_bitwise(tmp_path):
 
     checkpoint = _until(requeued, 900, job_id, out_file)
     # Slurm holds a requeued job a few minutes (BeginTime): start it now; and give the
-    # resumed attempt all the time it needs (the signal is the first attempt's test)
+    # resumed attempt all the time it needs (the signal is the first attempt's test).
+    # slurmd refuses ("Job credential revoked") a launch whose credential dates from the
+    # second in which the job's last one was revoked, and the job then ends: wait past it
+    time.sleep(2)
     update = ["scontrol", "update", f"JobId={job_id}"]
     subprocess.run([*update, "TimeLimit=30"], check=True, timeout=60)
     subprocess.run([*update, "StartTime=now"], timeout=60)  # refused if it has started
