@@ -288,6 +288,7 @@ class Runner(RunLifecycle):
             if not stopping and self.stop_requested():
                 return "interrupted", "signal"
         if self.stages:
+            writer.end_generations()
             self.best, self.refined, _ = refine_populations(
                 self.stages,
                 writer,

@@ -20,21 +20,9 @@ from .hybrid import PHASES, EliteArchive, HybridConfig, HybridResult, better, re
 from .hybrid.memetic import MemeticSchedule, improve
 from .hybrid.plan import nearest_levels
 from .problems import Evaluation
+from .stage_rows import BatchRows, DesignCache, evaluation_of, log_rows
 
-FLUSH_SECONDS = 0.25
-
-
-class DesignCache:
-    """Analyses of designs off the grid, by their bytes (scope ``none``: no memory)."""
-
-    def __init__(self, scope: str) -> None:
-        self.keep = scope != "none"
-        self.rows: dict[bytes, tuple] = {}
-
-    def split(self, designs: np.ndarray) -> tuple[list[int], list[bytes]]:
-        keys = [d.tobytes() for d in designs]
-        todo = [i for i, k in enumerate(keys) if not (self.keep and k in self.rows)]
-        return todo, keys
+FLUSH_SECONDS = 0.05
 
 
 class HybridStage:
@@ -81,10 +69,10 @@ class HybridStage:
         self.step = 0
         self.analysed = 0  # the refinement's analyses so far (replayed ones included)
         self.phase, self.phase_best, self.phase_counts = None, None, [0, 0, 0.0]
-        self.seen: dict[bytes, tuple] = {}  # every design's row, by its bytes
+        self.seen = BatchRows()  # the grid designs' rows (the memetic step's, the best's)
         self.schedule = MemeticSchedule(config.memetic_every, config.memetic_stagnation)
         self.generation = 0  # the GA's generation the batches follow
-        self.pending: list[dict] = []
+        self.pending: list[tuple] = []  # batches not yet committed to the log
         self.flushed_at = time.monotonic()
         self.ran = False
         self.refined: dict | None = None  # the refined design's record, once it ran
@@ -131,7 +119,7 @@ class HybridStage:
         self.step = int(rows["step"].max()) + 1
         self.cached.total_new += int(rows["analysed"].sum())
         e = Evaluation(rows["objective"], rows["constraints"], rows["peaks"], rows["diverged"])
-        self._remember(rows["designs"], e)
+        self._remember(rows["designs"], e, True)
         L = nearest_levels(self.encoding, rows["designs"])
         self.archive.add(L, e.objective, e.constraints)
         if self.cached.cache.scope == "run":
@@ -206,9 +194,12 @@ class HybridStage:
         e, analysed = self._analysed(designs, levels)
         if phase != "memetic":  # the memetic step's analyses count with the GA's
             self.analysed += int(analysed.sum())
-        self._remember(designs, e)
-        self._queue(step, phase, designs, e, analysed)
-        self._track(phase, e, analysed, time.perf_counter() - t0, len(designs) > 1)
+        self._remember(designs, e, levels is not None)
+        self.pending.append((step, phase, self.generation, designs, e, analysed))
+        if time.monotonic() - self.flushed_at > FLUSH_SECONDS:
+            self.flush()
+        if self.say is not None:  # the progress line's figures
+            self._track(phase, e, analysed, time.perf_counter() - t0, len(designs) > 1)
         return e
 
     def _track(self, phase, e: Evaluation, analysed, seconds, line: bool) -> None:
@@ -216,6 +207,8 @@ class HybridStage:
         continuous iteration (its difference batch)."""
         if phase != self.phase:
             self.phase, self.phase_best, self.phase_counts = phase, None, [0, 0, 0.0]
+        if not len(e.objective):
+            return
         b = int(np.lexsort((np.arange(len(e.objective)), e.objective, ~e.feasible))[0])
         mine = (float(e.objective[b]), bool(e.feasible[b]))
         pb = self.phase_best
@@ -246,57 +239,31 @@ class HybridStage:
         todo, keys = self.designs.split(designs)
         analysed = np.zeros(len(designs), bool)
         analysed[todo] = True
-        fresh = {}
-        if todo:
-            got = self.analyse(designs[todo])
-            for j, i in enumerate(todo):
-                fresh[keys[i]] = (
-                    got.objective[j],
-                    got.constraints[j],
-                    got.peaks[j],
-                    got.diverged[j],
-                )
-            if self.designs.keep:
-                self.designs.rows.update(fresh)
-        return _evaluation([fresh.get(k) or self.designs.rows[k] for k in keys]), analysed
+        if not todo:
+            return self.designs.evaluation(keys), analysed
+        got = self.analyse(designs if len(todo) == len(designs) else designs[todo])
+        got = evaluation_of(got)
+        if self.designs.keep:
+            self.designs.add([keys[i] for i in todo], got)
+        if len(todo) == len(designs):
+            return got, analysed
+        return self.designs.evaluation(keys), analysed
 
-    def _remember(self, designs, e: Evaluation) -> None:
-        for x, row in zip(designs, zip(e.objective, e.constraints, e.peaks, e.diverged)):
-            self.seen[x.tobytes()] = row
+    def _remember(self, designs, e: Evaluation, on_grid: bool) -> None:
+        if on_grid:
+            self.seen.add(designs, e)
 
     def peaks_of(self, design: np.ndarray) -> np.ndarray:
-        return self.seen[np.ascontiguousarray(design, np.float64).tobytes()][2]
+        return self.seen.rows([design]).peaks[0]
 
     def rows_of(self, designs: np.ndarray) -> Evaluation:
         """The evaluation of designs this stage asked for."""
-        return _evaluation([self.seen[np.ascontiguousarray(x).tobytes()] for x in designs])
-
-    def _queue(self, step, phase, designs, e: Evaluation, analysed) -> None:
-        """Queue a batch's rows for the log; they are committed together every
-        ``FLUSH_SECONDS`` (a killed run loses at most those, which a resume analyses
-        again: the same designs, the same result)."""
-        n = len(designs)
-        rows = {
-            "designs": designs,
-            "objective": e.objective,
-            "constraints": e.constraints,
-            "peaks": e.peaks,
-            "diverged": e.diverged,
-            "feasible": e.feasible,
-            "analysed": analysed,
-            "phase": np.full(n, PHASES.index(phase), np.uint8),
-            "step": np.full(n, step, np.int64),
-            "island": np.full(n, self.island or 0, np.int32),
-            "generation": np.full(n, self.generation, np.int32),
-        }
-        self.pending.append(rows)
-        if time.monotonic() - self.flushed_at > FLUSH_SECONDS:
-            self.flush()
+        return self.seen.rows(designs)
 
     def flush(self) -> None:
         """Commit the queued rows to the run log."""
         if self.pending:
-            rows = {k: np.concatenate([p[k] for p in self.pending]) for k in self.pending[0]}
+            rows = log_rows(self.pending, self.island or 0)
             self.pending = []
             self.writer.append_refinement(rows, self.total)
         self.flushed_at = time.monotonic()
@@ -313,14 +280,13 @@ class HybridStage:
         else:
             self.analysed += int(r["analysed"].sum())
         e = Evaluation(r["objective"], r["constraints"], r["peaks"], r["diverged"])
-        self._remember(designs, e)
+        self._remember(designs, e, levels is not None)
         # the caches as the uninterrupted run left them: grid designs in the GA's, by
         # genome; the others by their bytes
         if levels is not None:
             self.cached.cache.add_generation(self.encoding.genomes(levels), e)
         elif self.designs.keep:
-            for x, row in zip(designs, zip(e.objective, e.constraints, e.peaks, e.diverged)):
-                self.designs.rows.setdefault(x.tobytes(), row)
+            self.designs.add([x.tobytes() for x in designs], e, first=True)
         return e
 
     def _progress(self, phase) -> str:
@@ -333,15 +299,6 @@ class HybridStage:
             f"feasible {'yes' if feasible else 'no '}"
             f"  new {new:5d}  hits {hits:5d}  {seconds:8.3f} s  ({where}){island}"
         )
-
-
-def _evaluation(rows) -> Evaluation:
-    return Evaluation(
-        np.array([r[0] for r in rows], np.float64),
-        np.array([r[1] for r in rows], np.float64),
-        np.array([r[2] for r in rows], np.float64),
-        np.array([r[3] for r in rows], bool),
-    )
 
 
 def grid_best_record(result: HybridResult, encoding, fitness_config, island, generation, peaks):

@@ -16,11 +16,13 @@ from distga.config import load_job
 from distga.driver import Runner
 from distga.evaluators import SerialEvaluator
 from distga.ga import Encoding
-from distga.hybrid import EliteArchive, HybridConfig, refine
+from distga.hybrid import PHASES, EliteArchive, HybridConfig, refine
 from distga.hybrid.continuous import slsqp_refine
+from distga.hybrid.elites import first_rows
 from distga.hybrid.grid import grid_search, neighbourhood
-from distga.problems import make_problem
+from distga.problems import Evaluation, make_problem
 from distga.runlog import RunReader
+from distga.stage_rows import BatchRows, log_rows
 
 JOB = REPO / "jobs" / "hybrid-active.toml"
 FIELDS = ("designs", "objective", "constraints", "peaks", "phase", "step", "feasible", "island")
@@ -85,6 +87,74 @@ def test_neighbourhood_stays_on_the_grid_and_pairs_move_two_variables():
     assert n.tolist() == [[1, 63], [2, 63], [0, 61], [0, 62]]
     p = neighbourhood(np.array([5, 5]), 64, 1, pairs=1)
     assert len(p) == 4 + 4 and ((np.abs(p - 5) > 0).sum(axis=1) == 2).sum() == 4
+
+
+def _neighbourhood_by_hand(levels, n_levels, radius, pairs):
+    """Every single move, then every pair move, one vector at a time."""
+    out = []
+    for v in range(len(levels)):
+        for d in [d for d in range(-radius, radius + 1) if d]:
+            q = levels.copy()
+            q[v] += d
+            out.append(q)
+    steps = [d for d in range(-pairs, pairs + 1) if d]
+    for a in range(len(levels)):
+        for b in range(a + 1, len(levels)):
+            for da in steps:
+                for db in steps:
+                    q = levels.copy()
+                    q[a] += da
+                    q[b] += db
+                    out.append(q)
+    return [q.tolist() for q in out if ((q >= 0) & (q < n_levels)).all()]
+
+
+@pytest.mark.parametrize("radius, pairs", [(1, 0), (3, 0), (3, 2), (2, 1)])
+def test_the_neighbourhood_is_every_move_in_its_fixed_order(radius, pairs):
+    rng = np.random.default_rng(radius * 10 + pairs)
+    for levels in [np.array([0, 63, 5]), *rng.integers(0, 64, (5, 8))]:
+        got = neighbourhood(levels, 64, radius, pairs)
+        assert got.tolist() == _neighbourhood_by_hand(levels, 64, radius, pairs)
+
+
+def test_first_rows_are_the_distinct_rows_at_their_first_occurrence_in_their_order():
+    rng = np.random.default_rng(3)
+    # 12 variables of 64 levels do not fit one integer key: numpy's row-wise unique then
+    for n_var, n_levels in [(1, 2), (2, 4), (8, 64), (12, 64), (3, 1000)]:
+        L = rng.integers(0, n_levels, (300, n_var))
+        L = np.vstack([L, L[::3], L[:0]])
+        want = np.unique(L, axis=0, return_index=True)[1]
+        assert np.array_equal(first_rows(L), want)
+    assert first_rows(np.zeros((0, 3), np.int64)).tolist() == []
+
+
+def test_batch_rows_give_the_latest_row_of_a_design_by_its_bytes():
+    def ev(objective):
+        n = len(objective)
+        return Evaluation(
+            np.array(objective), np.zeros((n, 1)), np.zeros((n, 2)), np.zeros(n, bool)
+        )
+
+    rows = BatchRows()
+    rows.add(np.array([[0.0, 1.0], [2.0, 3.0]]), ev([1.0, 2.0]))
+    rows.add(np.array([[2.0, 3.0]]), ev([5.0]))
+    assert rows.rows(np.array([[2.0, 3.0], [0.0, 1.0]])).objective.tolist() == [5.0, 1.0]
+    with pytest.raises(KeyError):  # -0.0 == 0.0, but its bytes are another design's
+        rows.rows(np.array([[-0.0, 1.0]]))
+
+
+def test_the_logged_rows_of_queued_batches_repeat_each_batchs_step_and_phase():
+    g = np.array([[-1.0, 0.0], [0.5, -1.0], [-1.0, -2.0]])
+    e = Evaluation(np.arange(3.0), g, np.zeros((3, 2)), np.array([False, False, True]))
+    a, b = e.take(np.array([0, 1])), e.take(np.array([2]))
+    batches = [(4, "grid", 7, np.zeros((2, 2)), a, np.array([True, False]))]
+    batches.append((5, "continuous", 7, np.ones((1, 2)), b, np.array([True])))
+    rows = log_rows(batches, island=2)
+    assert rows["step"].tolist() == [4, 4, 5] and rows["island"].tolist() == [2, 2, 2]
+    assert rows["phase"].tolist() == [PHASES.index("grid")] * 2 + [PHASES.index("continuous")]
+    assert rows["feasible"].tolist() == e.feasible.tolist() == [True, False, False]
+    assert rows["analysed"].tolist() == [True, False, True]
+    assert rows["designs"].shape == (3, 2) and rows["generation"].tolist() == [7, 7, 7]
 
 
 def _quadratic(X):

@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .elites import better
+from .elites import violation
 
 
 class BudgetSpent(Exception):
@@ -36,34 +36,51 @@ class Point:
         self.spent = spent  # () -> bool: stop before the next batch
         self.seen: dict[bytes, tuple[float, np.ndarray, np.ndarray]] = {}
         self.best: tuple[np.ndarray, float, np.ndarray] | None = None
+        self.best_violation = 0.0
         self.improved = 0  # the iterations since the best design last improved
 
     def designs(self, U: np.ndarray) -> np.ndarray:
-        return self.lower + self.width * np.clip(U, 0.0, 1.0)
+        return self.lower + self.width * np.minimum(np.maximum(U, 0.0), 1.0)  # np.clip's
 
     def values(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Objective, constraints and peaks at the rows of ``U``; unseen rows in one batch."""
         X = self.designs(np.atleast_2d(U))
         keys = [x.tobytes() for x in X]
-        todo, asked = [], set()  # the first row of each design not seen yet
+        first: dict[bytes, int] = {}  # the first row of each design not seen yet
         for i, k in enumerate(keys):
-            if k not in self.seen and k not in asked:
-                asked.add(k)
-                todo.append(i)
-        if todo:
+            if k not in self.seen:
+                first.setdefault(k, i)
+        if first:
             if self.spent():
                 raise BudgetSpent
-            e = self.evaluate(X[todo])
-            peaks = getattr(e, "peaks", None)
-            for j, i in enumerate(todo):
-                f, g = float(e.objective[j]), np.asarray(e.constraints[j], np.float64)
-                p = np.asarray(peaks[j], np.float64) if peaks is not None else np.array([f])
-                self.seen[keys[i]] = (f, g, p)
-                if self.best is None or better(f, g, self.best[1], self.best[2]):
-                    self.best = (X[i].copy(), f, g.copy())
-                    self.improved = 0
+            self._add(X, keys, list(first.values()))
+        if len(keys) == 1:
+            f, g, p = self.seen[keys[0]]
+            return np.array([f]), g[None], p[None]
         rows = [self.seen[k] for k in keys]
-        return tuple(np.array([r[c] for r in rows]) for c in range(3))
+        return tuple(np.array(c) for c in zip(*rows))
+
+    def _add(self, X: np.ndarray, keys: list[bytes], todo: list[int]) -> None:
+        """Analyse rows ``todo`` of ``X`` in one batch; keep them and the best design."""
+        e = self.evaluate(X[todo])
+        F = np.asarray(e.objective, np.float64)
+        G = np.asarray(e.constraints, np.float64).reshape(len(todo), -1)
+        peaks = getattr(e, "peaks", None)
+        P = F[:, None] if peaks is None else np.asarray(peaks, np.float64).reshape(len(todo), -1)
+        V = violation(G).tolist()  # ``better``'s order, its violations taken once a batch
+        for i, f, g, p, v in zip(todo, F.tolist(), G, P, V):
+            self.seen[keys[i]] = (f, g, p)
+            if self.best is None or beats(f, v, self.best[1], self.best_violation):
+                self.best = (X[i].copy(), f, g.copy())
+                self.best_violation = v
+                self.improved = 0
+
+
+def beats(f_a: float, v_a: float, f_b: float, v_b: float) -> bool:
+    """``better`` on objectives and total violations already taken."""
+    if v_a > 0 or v_b > 0:
+        return v_a < v_b
+    return f_a < f_b
 
 
 def is_minimax(objective: float, peaks: np.ndarray | None) -> bool:

@@ -34,6 +34,17 @@ def rank(objective: np.ndarray, constraints: np.ndarray) -> np.ndarray:
     return np.lexsort((np.arange(len(k)), k[:, 1], k[:, 0]))
 
 
+def first_rows(L: np.ndarray) -> np.ndarray:
+    """The index of each distinct row of ``L`` (non-negative levels) at its first
+    occurrence, in the rows' lexicographic order (``np.unique(L, axis=0)``'s)."""
+    bits = int(L.max(initial=0)).bit_length()
+    if L.ndim != 2 or L.shape[1] * bits > 62 or (len(L) and L.min() < 0):
+        return np.unique(L, axis=0, return_index=True)[1]
+    shifts = bits * np.arange(L.shape[1] - 1, -1, -1, dtype=np.int64)
+    key = (L.astype(np.int64) << shifts).sum(axis=1)  # lexicographic order as integers
+    return np.unique(key, return_index=True)[1]
+
+
 class EliteArchive:
     """The ``size`` best feasible designs seen, each at least ``min_distance`` levels
     from every better one in some variable (Chebyshev distance on the grid).
@@ -64,7 +75,7 @@ class EliteArchive:
         L = np.vstack([p[0] for p in self.parts])
         f = np.concatenate([p[1] for p in self.parts])
         g = np.vstack([p[2] for p in self.parts])
-        _, first = np.unique(L, axis=0, return_index=True)
+        first = first_rows(L)
         keep = first[rank(f[first], g[first])]  # equals in the levels' order: any order of adding
         return L[keep], f[keep], g[keep]
 

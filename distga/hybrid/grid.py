@@ -18,6 +18,7 @@ must move together, at a ratio no single move has) in a few small batches.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Callable
 
@@ -30,23 +31,29 @@ def neighbourhood(levels: np.ndarray, n_levels: int, radius: int, pairs: int = 0
     """(k, n_var) every vector that differs from ``levels`` in one variable by 1..radius
     levels, then (``pairs`` > 0) in two variables by 1..pairs levels each, inside
     0..n_levels-1 (in a fixed order)."""
-    n_var = len(levels)
-    moves = [d for d in range(-radius, radius + 1) if d]
+    out = np.asarray(levels, np.int64)[None] + moves(len(levels), radius, pairs)
+    return out[((out >= 0) & (out < n_levels)).all(axis=1)]
+
+
+@functools.lru_cache(maxsize=32)
+def moves(n_var: int, radius: int, pairs: int) -> np.ndarray:
+    """(k, n_var) the neighbourhood's moves, in ``neighbourhood``'s order (read-only)."""
+    single = [d for d in range(-radius, radius + 1) if d]
     out = []
     for v in range(n_var):
-        for d in moves:
-            q = levels.copy()
-            q[v] += d
+        for d in single:
+            q = np.zeros(n_var, np.int64)
+            q[v] = d
             out.append(q)
     steps = [d for d in range(-pairs, pairs + 1) if d]
     for a, b in itertools.combinations(range(n_var), 2):
         for da, db in itertools.product(steps, steps):
-            q = levels.copy()
-            q[a] += da
-            q[b] += db
+            q = np.zeros(n_var, np.int64)
+            q[a], q[b] = da, db
             out.append(q)
-    out = np.array(out, dtype=np.int64).reshape(-1, n_var)
-    return out[((out >= 0) & (out < n_levels)).all(axis=1)]
+    m = np.array(out, dtype=np.int64).reshape(-1, n_var)
+    m.flags.writeable = False
+    return m
 
 
 def grid_search(

@@ -72,32 +72,59 @@ def set_count(f: h5py.File, name: str, value: int) -> None:
     attr.write(np.array(value, dtype=np.int64))
 
 
+class Columns:
+    """The refinement's datasets of an open log, bound once, written through low-level
+    h5py (a dataset looked up by name, and a high-level slice write, each cost as much
+    as the rows)."""
+
+    def __init__(self, f: h5py.File) -> None:
+        g = f[GROUP]
+        self.f = f
+        # a log of an earlier version has no island column
+        self.columns = [(n, g[n], h5py.h5t.py_create(g[n].dtype)) for n in COLUMNS if n in g]
+        r = f[REFINED]
+        self.refined = {n: r[n] for n in ("design", "objective", "constraints", "feasible")}
+
+    def append(self, rows: dict, analyses: int) -> int:
+        """Write a batch of rows after the committed ones, flush, then raise the marker
+        and the analyses count and flush again; the rows committed after it."""
+        f = self.f
+        start = int(f.attrs[MARKER])
+        n = len(rows["objective"])
+        for name, ds, mtype in self.columns:
+            arr = np.ascontiguousarray(rows[name], dtype=ds.dtype)
+            tail = ds.shape[1:]
+            dsid = ds.id
+            dsid.set_extent((start + n, *tail))
+            if n:
+                fspace = dsid.get_space()
+                fspace.select_hyperslab((start, *(0,) * len(tail)), (n, *tail))
+                dsid.write(h5py.h5s.create_simple(arr.shape), fspace, arr, mtype=mtype)
+        f.flush()
+        set_count(f, MARKER, start + n)
+        set_count(f, "analyses", analyses)
+        f.flush()
+        return start + n
+
+    def set_refined(self, design, objective, constraints, feasible) -> None:
+        r = self.refined
+        r["design"][...] = np.asarray(design, np.float64)
+        r["objective"][...] = float(objective)
+        r["constraints"][...] = np.asarray(constraints, np.float64)
+        r["feasible"][...] = bool(feasible)
+        self.f.flush()
+
+    def trim(self) -> None:
+        """Cut the rows past the marker (``trim``)."""
+        n = int(self.f.attrs[MARKER])
+        for _, ds, _ in self.columns:
+            if ds.shape[0] != n:
+                ds.resize(n, axis=0)
+
+
 def append(f: h5py.File, rows: dict, analyses: int) -> int:
-    """Write a batch of rows after the committed ones, flush, then raise the marker and
-    the analyses count and flush again; the rows committed after it."""
-    g = f[GROUP]
-    start = int(f.attrs[MARKER])
-    n = len(rows["objective"])
-    for name in COLUMNS:
-        if name not in g:  # a log of an earlier version (no island column)
-            continue
-        ds = g[name]
-        ds.resize(start + n, axis=0)
-        ds[start : start + n] = np.asarray(rows[name], dtype=ds.dtype)
-    f.flush()
-    set_count(f, MARKER, start + n)
-    set_count(f, "analyses", analyses)
-    f.flush()
-    return start + n
-
-
-def set_refined(f: h5py.File, design, objective, constraints, feasible) -> None:
-    r = f[REFINED]
-    r["design"][...] = np.asarray(design, np.float64)
-    r["objective"][...] = float(objective)
-    r["constraints"][...] = np.asarray(constraints, np.float64)
-    r["feasible"][...] = bool(feasible)
-    f.flush()
+    """``Columns(f).append(rows, analyses)``: one batch."""
+    return Columns(f).append(rows, analyses)
 
 
 def trim(f: h5py.File) -> None:

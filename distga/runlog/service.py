@@ -291,6 +291,12 @@ class WriterProcess(Channel):
         self._call("append_refinement", rows, analyses, reply=True)
         self._keep_up()
 
+    def end_generations(self) -> None:
+        """The last generation is in: the writer cuts the generations' datasets to length
+        now (sent at once), while this process goes on, not at the close."""
+        self._call("trim_generations", reply=True)
+        self._keep_up()
+
     def set_best(self, **values) -> None:
         """Overwrite the ``best`` record's fields (``RunWriter.set_best``)."""
         self._call("set_best", **values)

@@ -162,6 +162,7 @@ class RunWriter:
         self.timing = f["timing"]
         self.best = f["best"]
         self.migrations = f["migrations"]
+        self._refinement = refinement.Columns(f) if refinement.GROUP in f else None
         self._pop_rows = [{name: Rows(g[name]) for name in PER_GENERATION} for g in self.pops]
         self._timing_rows = {name: Rows(ds) for name, ds in self.timing.items()}
         if "migration_rng_state" in f:
@@ -337,11 +338,10 @@ class RunWriter:
         self.f.attrs[key] = value
 
     def append_refinement(self, rows: dict, analyses: int) -> None:
-        """Commit a batch of the hybrid's refinement (``refinement.append``)."""
-        refinement.append(self.f, rows, analyses)
+        self._refinement.append(rows, analyses)  # a batch committed (``Columns.append``)
 
     def set_refined(self, design, objective, constraints, feasible) -> None:
-        refinement.set_refined(self.f, design, objective, constraints, feasible)
+        self._refinement.set_refined(design, objective, constraints, feasible)
 
     def set_analyses(self, analyses: int) -> None:
         """The root attribute ``analyses``: the run's analyses over every phase."""
@@ -377,17 +377,22 @@ class RunWriter:
         except OSError:  # read-only now: the next write says so
             pass
 
+    def trim_generations(self) -> None:
+        """Cut the generations' datasets to the committed generations (at close or before)."""
+        for rows in [*self._pop_rows, self._timing_rows]:
+            for r in rows.values():
+                r.trim(self.generations)
+        if self._sums is not None:
+            self._sums.trim(self.generations)
+
     def close(self) -> None:
         """Cut every dataset to the committed generations and close the file (then raise
         if its path no longer names it)."""
         if self.f.id.valid:
             try:
-                for rows in [*self._pop_rows, self._timing_rows]:
-                    for r in rows.values():
-                        r.trim(self.generations)
-                if self._sums is not None:
-                    self._sums.trim(self.generations)
-                refinement.trim(self.f)
+                self.trim_generations()
+                if self._refinement is not None:
+                    self._refinement.trim()
             finally:
                 self._marker = None
                 self.f.close()
