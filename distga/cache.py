@@ -215,6 +215,7 @@ class CachedEvaluation:
         self.last_new = 0
         self.last_hits = 0
         self.total_new = 0
+        self.nothing = Evaluation.concatenate([], cache.n_constraints, cache.n_peaks)
 
     def plan(self, genomes: np.ndarray, designs: np.ndarray) -> tuple:
         """First half of a call: the designs that need an analysis, and how to assemble."""
@@ -223,9 +224,18 @@ class CachedEvaluation:
         keys, todo = self.cache.plan(genomes)
         return (keys, todo), designs[todo]
 
-    def complete(self, plan: tuple, analysed: Evaluation) -> Evaluation:
-        """Second half: merge the analyses of ``plan``'s designs with the cache hits."""
+    @staticmethod
+    def sends(plan: tuple, todo: np.ndarray) -> bool:
+        """Whether a plan's designs ``todo`` go to the backend (not when every one is a
+        hit; always with the cache off, whose plan is the batch itself)."""
+        return len(todo) > 0 or plan[0] is None
+
+    def complete(self, plan: tuple, analysed: Evaluation | None) -> Evaluation:
+        """Second half: merge the analyses of ``plan``'s designs (None: none were sent)
+        with the cache hits."""
         keys, todo = plan
+        if analysed is None:
+            analysed = self.nothing
         if keys is None:
             result = analysed
             self.last_new, self.last_hits = len(analysed.objective), 0
@@ -237,8 +247,4 @@ class CachedEvaluation:
 
     def __call__(self, genomes: np.ndarray, designs: np.ndarray) -> Evaluation:
         plan, todo = self.plan(genomes, designs)
-        analysed = self.analyse(todo) if len(todo) or plan[0] is None else None
-        if analysed is None:
-            c = self.cache
-            analysed = Evaluation.concatenate([], c.n_constraints, c.n_peaks)
-        return self.complete(plan, analysed)
+        return self.complete(plan, self.analyse(todo) if self.sends(plan, todo) else None)

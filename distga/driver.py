@@ -122,13 +122,13 @@ class Runner(RunLifecycle):
     # -- the analyses ----------------------------------------------------------
     def _analyse(self, island: int, designs: np.ndarray) -> Evaluation:
         """Island ``island``'s analysis of ``designs`` (its group of ranks, under MPI)."""
-        return self._routed(island, designs, True)[island]
+        return self._routed({island: designs}, True)[island]
 
-    def _routed(self, island: int, designs: np.ndarray | None, collect: bool) -> dict:
-        """Submit ``designs`` for ``island`` (None: nothing), then collect where asked."""
+    def _routed(self, sends: dict[int, np.ndarray], collect: bool) -> dict:
+        """Submit each island's designs in ``sends``, then collect where asked."""
         t0 = time.perf_counter()
         try:
-            if designs is not None:
+            for island, designs in sends.items():
                 self.router.submit(island, designs)
             return self.router.collect() if collect else {}
         finally:
@@ -143,20 +143,19 @@ class Runner(RunLifecycle):
         analysed is a hit for island i+1. Designs all known are not sent.
         """
         shared = self.isl["cache"] == "shared"
-        c = self.caches[0]
-        empty = Evaluation.concatenate([], c.n_constraints, c.n_peaks)
         plans, out = [], [None] * self.k
         for i, (genomes, designs) in enumerate(asked):
-            plan, todo = self.cached[i].plan(genomes, designs)
-            send = todo if len(todo) or plan[0] is None else None
+            cached = self.cached[i]
+            plan, todo = cached.plan(genomes, designs)
+            send = {i: todo} if cached.sends(plan, todo) else {}
             plans.append(plan)
             if shared:  # complete before the next island plans: its hits include these
-                out[i] = self.cached[i].complete(plan, self._routed(i, send, True).get(i, empty))
+                out[i] = cached.complete(plan, self._routed(send, True).get(i))
             else:
-                self._routed(i, send, collect=False)
+                self._routed(send, collect=False)
         if not shared:
-            results = self._routed(0, None, collect=True)
-            out = [self.cached[i].complete(p, results.get(i, empty)) for i, p in enumerate(plans)]
+            results = self._routed({}, collect=True)
+            out = [self.cached[i].complete(p, results.get(i)) for i, p in enumerate(plans)]
         return out
 
     # -- the log -------------------------------------------------------------------

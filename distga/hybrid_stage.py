@@ -225,14 +225,9 @@ class HybridStage:
     def _analysed(self, designs, levels) -> tuple[Evaluation, np.ndarray]:
         """The batch's evaluation, and which rows were analysed now (not cache hits)."""
         if levels is not None:  # on the grid: through the GA's cache, by genome
-            plan, todo = self.cached.plan(self.encoding.genomes(levels), designs)
-            c = self.cached.cache
-            got = (
-                self.analyse(todo)
-                if len(todo) or plan[0] is None
-                else Evaluation.concatenate([], c.n_constraints, c.n_peaks)
-            )
-            e = self.cached.complete(plan, got)
+            cached = self.cached
+            plan, todo = cached.plan(self.encoding.genomes(levels), designs)
+            e = cached.complete(plan, self.analyse(todo) if cached.sends(plan, todo) else None)
             analysed = np.zeros(len(designs), bool)
             analysed[slice(None) if plan[0] is None else plan[1]] = True
             return e, analysed

@@ -81,38 +81,54 @@ def test_messages_over_the_eager_limit_do_not_deadlock(tmp_path):
 
 
 SERIAL_VS_MPI = """
+import math, sys, time, traceback
 import numpy as np
 from mpi4py import MPI
 from distga.problems import SuspensionProblem
 from distga.parallel import MasterWorkerEvaluator, serve
+from distga.parallel.protocol import THREAD_SECONDS
 comm = MPI.COMM_WORLD
-p = SuspensionProblem("{variant}", repeat=10)  # costly blocks: threaded, last chunk split
+repeat = None
+if comm.rank == 0:  # costly blocks (threaded, last chunk split) on a machine of any speed
+    probe = SuspensionProblem("{variant}")
+    x = np.tile(0.5 * (probe.lower + probe.upper), (probe.lanes, 1))
+    probe.evaluate(x)
+    t0 = time.perf_counter()
+    probe.evaluate(x)
+    repeat = max(10, math.ceil(4 * THREAD_SECONDS / (time.perf_counter() - t0)))
+p = SuspensionProblem("{variant}", repeat=comm.bcast(repeat))
 if comm.rank == 0:
-    rng = np.random.default_rng(9)
-    X = p.lower + (p.upper - p.lower) * rng.random((157, p.n_var))
-    for chunking in ("dynamic", "static"):
-        ev = MasterWorkerEvaluator(p, comm, chunking=chunking)
-        if chunking == "dynamic":
-            ev.warm_up()
-        a = ev.analyse(X)
-        b = p.evaluate(X)
-        assert np.array_equal(a.objective, b.objective), chunking
-        assert np.array_equal(a.constraints, b.constraints), chunking
-        assert np.array_equal(a.peaks, b.peaks) and np.array_equal(a.diverged, b.diverged)
-        assert ev.timing.designs.sum() == 157 and ev.timing.designs[1:].sum() > 0
-        # the dynamic hand-out splits the last chunk by road profile: still bitwise equal
-        assert (ev.split_chunks > 0) == (chunking == "dynamic"), (chunking, ev.split_chunks)
-    ev.close(0)
-    print("AGREE")
+    try:
+        rng = np.random.default_rng(9)
+        X = p.lower + (p.upper - p.lower) * rng.random((157, p.n_var))
+        for chunking in ("dynamic", "static"):
+            ev = MasterWorkerEvaluator(p, comm, chunking=chunking)
+            if chunking == "dynamic":
+                ev.warm_up()
+            a = ev.analyse(X)
+            b = p.evaluate(X)
+            assert np.array_equal(a.objective, b.objective), chunking
+            assert np.array_equal(a.constraints, b.constraints), chunking
+            assert np.array_equal(a.peaks, b.peaks) and np.array_equal(a.diverged, b.diverged)
+            assert ev.timing.designs.sum() == 157 and ev.timing.designs[1:].sum() > 0
+            # the dynamic hand-out splits the last chunk by road profile: still bitwise equal
+            assert (ev.split_chunks > 0) == (chunking == "dynamic"), (chunking, ev.split_chunks)
+        ev.close(0)
+        print("AGREE")
+    except BaseException:  # the workers wait in serve: end them all, now
+        traceback.print_exc()
+        sys.stderr.flush()
+        comm.Abort(1)
 else:
     serve(p, comm)
 """
 
 
 def test_costly_batches_with_the_masters_share_on_a_thread_change_nothing(tmp_path, job_file):
-    # a block of 8 designs at repeat 12 takes several ms: from the second generation on
-    # the master analyses its chunks on its helper thread while it serves the workers
-    costly = {"seed": 3, "problem": {"repeat": 12}, "cache": {"scope": "none"}}
+    # a block of 8 designs at repeat 40 takes several ms (on a kernel of 40,000 analyses a
+    # second, 8 ms; the thread's threshold is 2 ms): from the second generation on the
+    # master analyses its chunks on its helper thread while it serves the workers
+    costly = {"seed": 3, "problem": {"repeat": 40}, "cache": {"scope": "none"}}
     costly["ga"] = {"population": 40, "max_generations": 5, "stop_share": 1.0}
     job = str(job_file(costly | {"parallel": {"min_parallel_seconds": 0}}))
     hist = {}
@@ -283,8 +299,21 @@ def test_a_failed_batch_leaves_no_send_unmatched(tmp_path, job_file):
         env={"DISTGA_TEST_FAULT": "1:2"},
     )
     assert r.returncode == 1 and "injected test fault on rank 1" in r.stderr
+    said = _outside_tracebacks(r.stdout + r.stderr)  # MPICH's words, not quoted source
     for sign in ("Assertion", "pending", "Internal error"):
-        assert sign not in r.stdout + r.stderr, r.stdout + r.stderr
+        assert sign not in said, r.stdout + r.stderr
+
+
+def _outside_tracebacks(text: str) -> str:
+    """``text`` without the source lines that Python's tracebacks quote under each frame."""
+    out, quoting = [], False
+    for line in text.splitlines():
+        if line.startswith('  File "'):
+            quoting = True
+        elif not (quoting and line.startswith("    ")):
+            quoting = False
+            out.append(line)
+    return "\n".join(out)
 
 
 def test_every_rank_of_a_finished_job_ends_with_code_0(tmp_path, small_run):

@@ -31,8 +31,12 @@ def neighbourhood(levels: np.ndarray, n_levels: int, radius: int, pairs: int = 0
     """(k, n_var) every vector that differs from ``levels`` in one variable by 1..radius
     levels, then (``pairs`` > 0) in two variables by 1..pairs levels each, inside
     0..n_levels-1 (in a fixed order)."""
-    out = np.asarray(levels, np.int64)[None] + moves(len(levels), radius, pairs)
-    return out[((out >= 0) & (out < n_levels)).all(axis=1)]
+    return on_grid(np.asarray(levels, np.int64)[None] + moves(len(levels), radius, pairs), n_levels)
+
+
+def on_grid(points: np.ndarray, n_levels: int) -> np.ndarray:
+    """The rows of ``points`` (level vectors) inside 0..n_levels-1."""
+    return points[((points >= 0) & (points < n_levels)).all(axis=1)]
 
 
 @functools.lru_cache(maxsize=32)
@@ -116,5 +120,4 @@ PATTERN_STEPS = (1, 2, 4, 8)
 
 def pattern_points(levels: np.ndarray, move: np.ndarray, n_levels: int) -> np.ndarray:
     """``levels + m * move`` for m in ``PATTERN_STEPS``, those inside 0..n_levels-1."""
-    q = levels[None] + np.array(PATTERN_STEPS)[:, None] * move[None]
-    return q[((q >= 0) & (q < n_levels)).all(axis=1)]
+    return on_grid(levels[None] + np.array(PATTERN_STEPS)[:, None] * move[None], n_levels)

@@ -116,14 +116,17 @@ class HybridConfig:
                 v = float(v)
             if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
                 bad(f.name, self.ALLOWED[f.name], v)
-            least = {"elites": 1, "grid_radius": 1, "max_iterations": 1, "memetic_elites": 1}
-            least["regrid_pairs"] = -1  # -1: as grid_pairs
-            if kind is int and v < least.get(f.name, 0):
+            if kind is int and v < _LEAST.get(f.name, 0):
                 bad(f.name, self.ALLOWED[f.name], v)
         if self.reentry not in self.REENTRIES:
             bad("reentry", self.ALLOWED["reentry"], self.reentry)
         if not (math.isfinite(self.fd_step) and 0 < self.fd_step < 0.5):
             bad("fd_step", self.ALLOWED["fd_step"], self.fd_step)
+
+
+# the integer settings' smallest values where not 0 (regrid_pairs -1: as grid_pairs)
+_LEAST = {"elites": 1, "grid_radius": 1, "max_iterations": 1, "memetic_elites": 1}
+_LEAST["regrid_pairs"] = -1
 
 
 @dataclass
