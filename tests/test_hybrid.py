@@ -200,6 +200,28 @@ def test_elite_archive_keeps_the_best_distinct_feasible_designs():
     ]  # [0, 0] too near, [20, 20] infeasible
 
 
+def test_elite_archive_picks_greedily_best_first_as_by_hand():
+    rng = np.random.default_rng(3)
+    a = EliteArchive(size=6, min_distance=5)
+    first = {}  # each feasible design at its first evaluation
+    for _ in range(4):  # generations with repeats, some infeasible
+        L, f, g = rng.integers(0, 12, (300, 3)), rng.random(300), rng.normal(-0.5, 0.5, (300, 2))
+        a.add(L, f, g)
+        for x, fx, gx in zip(L, f, g):
+            if (gx <= 0).all():
+                first.setdefault(tuple(x), fx)
+    got = a.elites()
+    pool = sorted(first, key=first.get)  # best first
+    pool_L, pool_f = np.array(pool), np.array([first[x] for x in pool])
+    chosen = []  # the rule by hand: each row in turn, kept if far from every kept one
+    for i in range(len(pool_f)):
+        if len(chosen) < 6 and all(np.abs(pool_L[i] - pool_L[j]).max() >= 5 for j in chosen):
+            chosen.append(i)
+    assert [e[0].tolist() for e in got] == [pool_L[i].tolist() for i in chosen]
+    assert [e[1] for e in got] == [float(pool_f[i]) for i in chosen]
+    assert 1 < len(got) <= 6
+
+
 def _suspension_refine(config, seed_designs):
     p = make_problem({"problem": "suspension", "variant": "active"})
     grid = Encoding(p.lower, p.upper, bits=6)  # the 64-level grid

@@ -85,9 +85,9 @@ class EliteArchive:
             return []
         L, f, g = self._pool()
         chosen: list[int] = []
-        for i in range(len(f)):
-            if all(np.abs(L[i] - L[j]).max() >= self.min_distance for j in chosen):
-                chosen.append(i)
-            if len(chosen) == self.size:
-                break
+        far = np.ones(len(f), bool)  # rows far enough from every chosen one
+        while len(chosen) < self.size and far.any():
+            i = int(np.argmax(far))  # greedy: the best row far from those chosen so far
+            chosen.append(i)
+            far &= np.abs(L - L[i]).max(axis=1) >= self.min_distance
         return [(L[i].copy(), float(f[i]), g[i].copy()) for i in chosen]
