@@ -27,6 +27,7 @@ from .runlog import (
     LogInUse,
     RunLogError,
     RunReader,
+    WriterDied,
     WriterStalled,
     read_retrying,
     writer_state,
@@ -331,7 +332,8 @@ def run_job(job, out: Path, resume: bool, args, evaluator, stop: StopFlag) -> in
     except LogInUse as e:  # another run took the log first (made, writes or repairs it)
         print(f"distga: error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    except (Stalled, WriterStalled, DiskFull) as e:  # one line: what happened, what is kept
+    # one line: what happened, what is kept
+    except (Stalled, WriterDied, WriterStalled, DiskFull) as e:
         print(f"distga: error: {e}", file=sys.stderr)
         return EXIT_INTERRUPTED if getattr(e, "stopping", False) else 1
     except Exception:

@@ -297,6 +297,7 @@ def test_a_killed_writer_ends_the_run_with_its_message_and_the_log_resumes(
     assert p.returncode == 1
     last = err.strip().splitlines()[-1]  # the real cause, not a follow-up error
     assert "writer process" in last and "ended unexpectedly" in last, err
+    assert "Traceback" not in err and "resume it" in last  # one line a user can act on
     with RunReader(out) as r:
         assert r.status == "running" and r.generations >= 3  # nobody left to mark it
     assert main(["resume", str(out), "--quiet"]) == 0

@@ -6,7 +6,7 @@ of a killed log; ``service`` runs the writer in a child process (``child``), fed
 ``wire``.
 """
 
-from .channel import WriterStalled
+from .channel import WriterDied, WriterStalled
 from .layout import (
     DAMAGED,
     FORMAT,
@@ -52,6 +52,7 @@ __all__ = [
     "repair",
     "STALE_SECONDS",
     "WriterProcess",
+    "WriterDied",
     "WriterStalled",
     "changed_at",
     "discard_ahead",

@@ -22,6 +22,11 @@ STOP_GRACE_SECONDS = 4.0
 WATCH_SECONDS = 0.1  # how often a watched wait looks at the stop request
 
 
+class WriterDied(RunLogError):
+    """The writer process ended without being asked to (killed); its committed
+    generations are kept."""
+
+
 class WriterStalled(RunLogError):
     """The writer process has not answered in ``stall_seconds`` (or within the grace
     after a stop request: ``stopping``); it was ended, its committed generations kept."""
@@ -143,10 +148,10 @@ class Channel:
     def _dead(self):
         code = self._proc.poll()
         self._closed = True
-        raise RunLogError(
-            f"the run log's writer process for {self.path} ended unexpectedly "
-            f"(exit {code}); its last committed generation is kept"
-        )
+        raise WriterDied(
+            f"{self.path}: the run log's writer process ended unexpectedly "
+            f"(exit {code}); the log keeps its committed generations (resume it)"
+        ) from None
 
     def _keep_up(self) -> None:
         """Wait only while the writer is behind by more than ``LAG`` messages or by one
