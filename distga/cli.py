@@ -197,6 +197,7 @@ def _info_lines(path) -> list[str]:
                 analyses,
                 wall,
                 r.refined(),
+                r.refines,
             ),
         ]
 

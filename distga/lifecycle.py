@@ -66,6 +66,7 @@ class RunLifecycle:
                 result.analyses,
                 result.seconds,
                 self.refined,
+                bool(self.stages),
             ):
                 self.print(line)
         return result

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .ga import Generation
-from .runlog.layout import pack_rng_state, rng_state_text
+from .runlog.layout import UNFINISHED, pack_rng_state, rng_state_text
 
 
 def versions() -> dict[str, str]:
@@ -66,7 +66,10 @@ def summary_lines(
     analyses: int,
     seconds: float | None = None,
     refined: dict | None = None,
+    refines: bool = False,
 ) -> list[str]:
+    """The run's summary: its status, its best grid design and (``refines``: a hybrid
+    run) its refined design off the grid, or why there is none."""
     out = [
         f"status {status}"
         + (f" ({stop_reason})" if stop_reason else "")
@@ -81,9 +84,25 @@ def summary_lines(
         out += [f"  {n:>4s} = {v:.6g}" for n, v in zip(names, best["design"])]
     if refined is not None:
         feas = "feasible" if refined["feasible"] else "infeasible"
-        out.append(f"refined f = {refined['objective']:.6g} ({feas}), off the grid")
+        worse = best.get("generation", 0) and not _beats(refined, best)
+        out.append(
+            f"refined f = {refined['objective']:.6g} ({feas}), off the grid"
+            + (" (not better than the grid design)" if worse else "")
+        )
         out += [f"  {n:>4s} = {v:.6g}" for n, v in zip(names, refined["design"])]
+    elif refines and status.split()[0] not in UNFINISHED:
+        out.append(
+            "no refined design off the grid: no continuous phase ran (hybrid.continuous "
+            "is false, or hybrid.evaluations was spent before it)"
+        )
     return out
+
+
+def _beats(a: dict, b: dict) -> bool:
+    """Whether design record ``a`` is better than ``b``: feasibility first, then f."""
+    if a["feasible"] != b["feasible"]:
+        return bool(a["feasible"])
+    return a["objective"] < b["objective"]
 
 
 _EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt)\b")

@@ -20,6 +20,7 @@ from distga.hybrid import PHASES, EliteArchive, HybridConfig, refine
 from distga.hybrid.continuous import slsqp_refine
 from distga.hybrid.elites import first_rows
 from distga.hybrid.grid import grid_search, neighbourhood
+from distga.outcome import summary_lines
 from distga.problems import Evaluation, make_problem
 from distga.runlog import RunReader
 from distga.stage_rows import BatchRows, log_rows
@@ -252,6 +253,26 @@ def test_refine_keeps_to_its_evaluations_and_is_deterministic():
     assert sum(asked) <= cfg.evaluations + 2**8 + 9 + cfg.regrid_steps * sweep
 
 
+def test_evaluations_caps_the_grid_phase_too_and_leaves_the_continuous_phase_its_rest():
+    p = make_problem({"problem": "suspension", "variant": "active"})
+    grid = Encoding(p.lower, p.upper, bits=6)
+    by_phase = {}
+
+    def ev(X, phase, levels):
+        by_phase[phase] = by_phase.get(phase, 0) + len(X)
+        return p.evaluate(X)
+
+    starts = [[3, 0, 17, 0, 35, 16, 0, 60], [0, 1, 40, 0, 62, 2, 0, 32]]
+    elites = []
+    for L in starts:
+        e = p.evaluate(grid.values(np.array([L])))
+        elites.append((np.array(L), float(e.objective[0]), e.constraints[0]))
+    cfg = HybridConfig(enabled=True, elites=2, evaluations=60, grid_evaluations=1000, regrid=False)
+    r = refine(elites, grid, cfg, ev)
+    assert by_phase.get("grid", 0) <= 60  # a sweep from both starts is 96: none fits
+    assert by_phase["continuous"] > 0 and r.refined is not None
+
+
 def test_a_job_without_the_pattern_keys_refines_as_before_them():
     """Logs made before ``grid_pattern`` and ``regrid_pairs`` existed resume with their
     stored jobs: by default there are no pattern moves and the regrid moves pairs as
@@ -322,6 +343,26 @@ def test_a_hybrid_run_logs_its_refinement_and_reports_both_designs(tmp_path, ref
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "refined f = " in text and "off the grid" in text and f"{analyses} analyses" in text
+
+
+def test_the_summary_says_which_design_is_better_and_why_there_is_no_refined_one():
+    best = {"generation": 9, "objective": 0.37, "feasible": True, "design": [1.0]}
+    worse = {"objective": 0.38, "feasible": True, "design": [1.2]}
+    lines = summary_lines(["x"], best, "converged", "", 9, 100, None, worse, True)
+    assert "refined f = 0.38 (feasible), off the grid (not better than the grid design)" in lines
+    better_one = dict(worse, objective=0.36)
+    lines = summary_lines(["x"], best, "converged", "", 9, 100, None, better_one, True)
+    assert "refined f = 0.36 (feasible), off the grid" in lines
+    none = summary_lines(["x"], best, "converged", "", 9, 100, None, None, True)
+    assert any(line.startswith("no refined design off the grid") for line in none)
+    for status in ("interrupted", "running (no writer: killed? resume it)"):  # not yet
+        assert not any(
+            "refined" in line
+            for line in summary_lines(["x"], best, status, "", 9, 100, None, None, True)
+        )
+    assert not any(
+        "refined" in line for line in summary_lines(["x"], best, "converged", "", 9, 100)
+    )
 
 
 @pytest.mark.slow

@@ -200,7 +200,7 @@ def refine(
         [(e[1], e[2]) for e in elites],
         "grid",
         config.grid_steps,
-        config.grid_evaluations,
+        min(config.grid_evaluations, config.evaluations),  # both caps hold
     )
     refined, path = None, []
     if config.continuous:

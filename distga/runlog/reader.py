@@ -312,6 +312,11 @@ class RunReader:
         """The hybrid's committed refinement rows (``runlog.refinement``), None if none."""
         return refinement.read(self.f)
 
+    @property
+    def refines(self) -> bool:
+        """Whether the run refines its GA's designs (a hybrid run's log)."""
+        return refinement.GROUP in self.f
+
     def refined(self) -> dict | None:
         """The refined design off the grid, None where there is none (yet)."""
         return refinement.read_refined(self.f)
