@@ -194,6 +194,31 @@ def test_a_corrupted_generation_is_named_and_refused(tmp_path, logs, capsys):
     assert "the timing of generation 3 does not match" in capsys.readouterr().err
 
 
+def test_a_corrupted_refinement_row_is_named_and_refused(tmp_path, capsys):
+    import zlib
+
+    from distga.runlog import refinement
+
+    out = tmp_path / "hybrid.h5"
+    hybrid = ["run", str(REPO / "jobs" / "hybrid-active.toml"), "--out", str(out), "--quiet"]
+    assert main([*hybrid, "--seed", "2"]) == 0
+    with h5py.File(out, "r") as f:  # each row's CRC-32 is of its values as stored, in order
+        g = f["refinement"]
+        assert g["checksum"].shape == g["objective"].shape
+        for row in (0, 300, g["objective"].shape[0] - 1):
+            crc = 0
+            for name in refinement.COLUMNS:
+                crc = zlib.crc32(np.ascontiguousarray(g[name][row]), crc)
+            assert crc == int(g["checksum"][row])
+        step = int(g["step"][300])
+    assert main(["info", str(out)]) == 0
+    capsys.readouterr()
+    _overwrite_row(out, "refinement/objective", 300)
+    assert main(["info", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"corrupted: refinement row 300 (step {step})" in err[0], err
+
+
 def test_resumed_logs_keep_their_checksums_and_older_logs_still_serve(tmp_path, logs, capsys):
     resumed = _copy(logs["killed"], tmp_path, "resumed.h5")
     assert main(["resume", str(resumed), "--quiet"]) == 0

@@ -369,8 +369,9 @@ class RunReader:
             raise RunLogError(f"{self.path}: a damaged run log ({type(e).__name__}: {e})") from None
 
     def check_sums(self, pops: list[dict] | None = None) -> None:
-        """Raise ``RunLogError`` naming the first committed generation whose rows do not
-        match their checksums (a log without checksums, of an earlier version, passes).
+        """Raise ``RunLogError`` naming the first committed generation (or refinement
+        row) whose rows do not match their checksums (a log without checksums, of an
+        earlier version, passes).
         ``pops``: the populations' rows, if already read (``population(i)``)."""
         n = self.generations
         if pops is None and CHECKSUMS in self.f and n:
@@ -378,6 +379,8 @@ class RunReader:
         bad = checksums.first_bad_part(
             self.f, n, [[p[k] for k in PER_GENERATION] for p in pops or []], self._rows
         )
+        if bad is None:
+            bad = refinement.first_bad_row(self.f)
         if bad is not None:
             raise RunLogError(
                 f"{self.path}: corrupted: {bad} does not match its checksum "

@@ -8,7 +8,9 @@ Layout::
                    phase (R,) uint8 (index into the attribute ``phases``),
                    step (R,) int64 (the batch: rows of one step were asked for together),
                    island (R,) int32 (the population whose elites the batch refines),
-                   generation (R,) int32 (the GA's generation the batch came after)
+                   generation (R,) int32 (the GA's generation the batch came after),
+                   checksum (R,) uint32 (the CRC-32 of the row's values as stored, in
+                   ``COLUMNS``' order; absent from logs of earlier versions)
     /refined/      design (n_var), objective, constraints (m), feasible: the best design
                    off the grid (NaN until the refinement ends)
     / attrs        refinement_rows (the commit marker: readers trust that many rows),
@@ -23,9 +25,12 @@ from __future__ import annotations
 import h5py
 import numpy as np
 
+from . import checksums
+
 GROUP = "refinement"
 REFINED = "refined"
 MARKER = "refinement_rows"
+CHECKSUM = "checksum"
 COLUMNS = {
     # name: (tail shape key, dtype)
     "designs": ("V", np.float64),
@@ -52,6 +57,7 @@ def create(f: h5py.File, phases: tuple[str, ...], n_var: int, n_constraints: int
         g.create_dataset(
             name, shape=(0, *tail), maxshape=(None, *tail), chunks=(256, *tail), dtype=dtype
         )
+    g.create_dataset(CHECKSUM, shape=(0,), maxshape=(None,), chunks=(256,), dtype=np.uint32)
     r = f.create_group(REFINED)
     r.create_dataset("design", data=np.full(n_var, np.nan))
     r.create_dataset("objective", data=np.array(np.nan))
@@ -82,6 +88,8 @@ class Columns:
         self.f = f
         # a log of an earlier version has no island column
         self.columns = [(n, g[n], h5py.h5t.py_create(g[n].dtype)) for n in COLUMNS if n in g]
+        if CHECKSUM in g:  # a log of an earlier version has none: none are written
+            self.columns.append((CHECKSUM, g[CHECKSUM], h5py.h5t.py_create(g[CHECKSUM].dtype)))
         r = f[REFINED]
         self.refined = {n: r[n] for n in ("design", "objective", "constraints", "feasible")}
 
@@ -91,8 +99,14 @@ class Columns:
         f = self.f
         start = int(f.attrs[MARKER])
         n = len(rows["objective"])
-        for name, ds, mtype in self.columns:
-            arr = np.ascontiguousarray(rows[name], dtype=ds.dtype)
+        arrays = [
+            np.ascontiguousarray(rows[name], dtype=ds.dtype)
+            for name, ds, _ in self.columns
+            if name != CHECKSUM
+        ]
+        if self.columns[-1][0] == CHECKSUM:
+            arrays.append(checksums.rows_crc(arrays, n))
+        for (_, ds, mtype), arr in zip(self.columns, arrays):
             tail = ds.shape[1:]
             dsid = ds.id
             dsid.set_extent((start + n, *tail))
@@ -167,3 +181,19 @@ def read_refined(f: h5py.File) -> dict | None:
     out["objective"] = float(out["objective"])
     out["feasible"] = bool(out["feasible"])
     return out
+
+
+def first_bad_row(f: h5py.File) -> str | None:
+    """The first committed refinement row whose values do not match its checksum, in
+    words, or None (none, or a log without refinement checksums)."""
+    if GROUP not in f or CHECKSUM not in f[GROUP]:
+        return None
+    g, rows = f[GROUP], read(f)
+    n = len(rows["objective"])
+    sums = g[CHECKSUM][:n]
+    if len(sums) < n:
+        return f"the checksums of refinement rows {len(sums)}..{n - 1} (missing)"
+    bad = checksums.first_bad_row([rows[name] for name in COLUMNS if name in g], sums)
+    if bad is None:
+        return None
+    return f"refinement row {bad} (step {int(rows['step'][bad])})"
