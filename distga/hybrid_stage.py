@@ -187,11 +187,15 @@ class HybridStage:
     def _batch(self, step: int, designs: np.ndarray, phase: str, levels) -> Evaluation:
         if step in self.replay:
             return self._replayed(step, designs, levels)
+        dropped = "generation" if phase == "memetic" else "refinement batch"  # in flight
         if self.stop_requested():
             self.flush()
-            raise Interrupted
+            raise Interrupted("stop requested", dropped)
         t0 = time.perf_counter()
-        e, analysed = self._analysed(designs, levels)
+        try:
+            e, analysed = self._analysed(designs, levels)
+        except Interrupted as x:  # a stop during the batch
+            raise Interrupted(str(x), dropped) from None
         if phase != "memetic":  # the memetic step's analyses count with the GA's
             self.analysed += int(analysed.sum())
         self._remember(designs, e, levels is not None)

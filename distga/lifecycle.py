@@ -41,8 +41,8 @@ class RunLifecycle:
         t_run = time.perf_counter()
         try:  # from here on, whatever goes wrong is the log's status
             status, reason = self._generations(writer, state, streams, compile_seconds)
-        except Interrupted:
-            status, reason = "interrupted", "signal (generation in flight dropped)"
+        except Interrupted as e:
+            status, reason = "interrupted", f"signal ({e.dropped} in flight dropped)"
         except KeyboardInterrupt:  # no stop flag installed: interrupted too, resumable
             status, reason = "interrupted", "keyboard interrupt"
             raise

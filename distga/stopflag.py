@@ -56,7 +56,8 @@ class StopFlag:
             hook()
         if launcher_rank() == 0:  # under mpiexec every rank gets it; rank 0 says so
             print(
-                f"distga: signal {signal.Signals(signum).name}: stopping after this generation",
+                f"distga: signal {signal.Signals(signum).name}: stopping; the log keeps what "
+                "is committed (resume it)",
                 file=sys.stderr,
                 flush=True,
             )

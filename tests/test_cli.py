@@ -358,7 +358,7 @@ def test_a_signal_while_the_program_starts_stops_the_run_after_generation_1(tmp_
     p.send_signal(signal.SIGUSR1)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 75, err
-    assert "stopping after this generation" in err
+    assert "stopping; the log keeps what is committed (resume it)" in err
     with RunReader(out) as r:
         assert r.status == "interrupted" and r.generations == 1
     assert main(["resume", str(out), "--quiet"]) == 0

@@ -393,6 +393,7 @@ def test_an_interrupted_refinement_resumes_to_the_uninterrupted_result(tmp_path,
     assert r.status == "interrupted"
     with RunReader(out) as log:
         assert 0 < int(log.attrs["refinement_rows"]) and log.refined() is None
+        assert log.attrs["stop_reason"] == "signal (refinement batch in flight dropped)"
     ev = SerialEvaluator(make_problem(job.problem_spec()))
     r = Runner(job, ev, out, quiet=True).run(resume=True)
     assert r.status == "converged"

@@ -146,7 +146,8 @@ def test_paper_run_sbatch_is_signalled_requeued_and_resumed_bitwise(tmp_path):
     assert info["Restarts"] == "1", (info, text)
     # attempt 1: SIGUSR1 before the limit, distga exits 75, the script requeues the job;
     # attempt 2: the script finds the log and resumes it
-    assert text.count("distga: signal SIGUSR1: stopping after this generation") == 1, text
+    said = "distga: signal SIGUSR1: stopping; the log keeps what is committed (resume it)"
+    assert text.count(said) == 1, text
     assert text.count(f"distga: interrupted, checkpoint in {out}; requeueing job {job_id}") == 1
     assert text.count(f"distga: {out} exists, resuming it") == 1, text
     first = text.split("exists, resuming it")[0]

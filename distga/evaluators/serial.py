@@ -11,7 +11,12 @@ from ..problems.base import Evaluation, Problem
 
 
 class Interrupted(Exception):
-    """The generation in flight was dropped because a stop was requested."""
+    """The work in flight (``dropped``: a generation, or a refinement batch) was dropped
+    because a stop was requested."""
+
+    def __init__(self, message: str = "", dropped: str = "generation") -> None:
+        super().__init__(message)
+        self.dropped = dropped
 
 
 class Stalled(RuntimeError):

@@ -45,12 +45,6 @@ def world():
     return MPI.COMM_WORLD
 
 
-def library_version() -> str:
-    from mpi4py import MPI
-
-    return MPI.Get_library_version().replace("\x00", "").strip().splitlines()[0]
-
-
 def _fault_hook():
     """Test hooks for fault cases, set by environment variables:
 

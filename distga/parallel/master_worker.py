@@ -71,6 +71,13 @@ from .protocol import (
 )
 
 
+def mpi_library() -> str:
+    """The MPI library's name and version: the first line of its own words, spaces
+    collapsed (MPICH pads its fields)."""
+    text = MPI.Get_library_version().replace("\x00", "").strip()
+    return " ".join(text.splitlines()[0].split())
+
+
 class MasterWorkerEvaluator:
     """Rank 0's evaluator: ``analyse(designs)`` spread over every rank of ``comm``."""
 
@@ -89,7 +96,7 @@ class MasterWorkerEvaluator:
         self.master_share = master_share
         self.chunking = chunking
         self.stop_requested = stop_requested or (lambda: False)
-        self.library = MPI.Get_library_version().replace("\x00", "").strip().splitlines()[0]
+        self.library = mpi_library()
         self.timing = RankTiming.zeros(self.n_ranks)
         self._m, self._p = problem.n_constraints, problem.n_peaks
         self._width = 1 + self._m + self._p + 1
