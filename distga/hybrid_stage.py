@@ -319,6 +319,7 @@ def grid_best_record(result: HybridResult, encoding, fitness_config, island, gen
         "generation": generation,
         "population": island,
         "feasible": feasible,
+        "found_by": 1,  # the refinement's grid search (runlog layout: best/found_by)
     }
 
 

@@ -78,9 +78,13 @@ def summary_lines(
     ]
     if best.get("generation", 0):
         feas = "feasible" if best["feasible"] else "infeasible"
-        out.append(
-            f"best f = {best['objective']:.6g} ({feas}), found in generation {best['generation']}"
+        g = best["generation"]
+        found = (
+            f"after generation {g} by the grid search"
+            if best.get("found_by")
+            else f"in generation {g}"
         )
+        out.append(f"best f = {best['objective']:.6g} ({feas}), found {found}")
         out += [f"  {n:>4s} = {v:.6g}" for n, v in zip(names, best["design"])]
     if refined is not None:
         feas = "feasible" if refined["feasible"] else "infeasible"

@@ -340,9 +340,15 @@ def test_a_hybrid_run_logs_its_refinement_and_reports_both_designs(tmp_path, ref
     assert np.allclose(grid_levels, np.rint(grid_levels))  # best/ stays on the grid
     assert analyses_attr == analyses > 0
     out = _run(tmp_path, "again")
+    with RunReader(out) as r:  # best/ says whether the GA or the grid search after it found it
+        pop = r.population()
+    ga_best = pop["objective"][(pop["constraints"] <= 0).all(axis=-1)].min()
+    assert best["found_by"] == (1 if best["objective"] < ga_best else 0)
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "refined f = " in text and "off the grid" in text and f"{analyses} analyses" in text
+    found = "found after generation" if best["found_by"] else "found in generation"
+    assert f"best f = {best['objective']:.6g} (feasible), {found}" in text
 
 
 def test_the_summary_says_which_design_is_better_and_why_there_is_no_refined_one():

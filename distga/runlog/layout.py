@@ -15,7 +15,9 @@ Layout (``format`` = "distga-run")::
                            n_ranks (G,): the ranks each generation ran on (a run
                            resumed on more ranks widens the others; fewer: zeros)
     /best/                 design, genome, objective, constraints, peaks,
-                           generation, population, feasible
+                           generation, population, feasible, found_by (0: the GA,
+                           1: the refinement's grid search after generation; absent
+                           from logs of earlier versions)
     /migrations            (M,) table: generation, source, target, genome, objective
     /checksums             (G, n_islands + 4) uint32: each generation's CRC-32s
                            (``checksums``; absent from logs of earlier versions)

@@ -242,6 +242,7 @@ class RunWriter:
             generation=generation,
             population=island,
             feasible=feasible,
+            found_by=0,
         )
 
     def append_timing(self, row: int, timing, master_overhead: float) -> None:
@@ -290,6 +291,8 @@ class RunWriter:
         self._mig_total = (count + len(arr), zlib.crc32(arr, crc))
 
     def set_best(self, **values) -> None:
+        if "found_by" not in self._best:  # a log of an earlier version has no such field
+            values.pop("found_by", None)
         for k, v in values.items():
             ds, mtype = self._best[k]
             arr = np.ascontiguousarray(v, dtype=ds.dtype)
