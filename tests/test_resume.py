@@ -305,11 +305,16 @@ def test_a_killed_writer_ends_the_run_with_its_message_and_the_log_resumes(
 
 
 @pytest.mark.slow
-def test_two_resumes_at_once_one_goes_on_the_other_is_refused_in_one_line(
-    tmp_path, slow_run, reference
-):
+def test_two_resumes_at_once_one_goes_on_the_other_is_refused_in_one_line(tmp_path, job_file):
+    # some 4 s left after the stop (0.1 s a generation), so that the second resume starts
+    # while the first runs, however slowly the machine starts processes
+    slower = {
+        "seed": 4,
+        "problem": {"repeat": 300},
+        "ga": {"population": 40, "max_generations": 40},
+    }
     out = tmp_path / "two.h5"
-    p = _spawn([*slow_run, "--out", str(out)])
+    p = _spawn(["run", str(job_file(slower)), "--quiet", "--out", str(out)])
     _wait_generations(out, 5, p)
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=30) == 75
@@ -321,4 +326,6 @@ def test_two_resumes_at_once_one_goes_on_the_other_is_refused_in_one_line(
     (err,) = [err for code, err in results if code == 2]
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("distga: error:"), err
-    _same_as_reference(out, reference)  # the winner's run, unharmed
+    with RunReader(out) as r:  # the winner's run, unharmed: whole, and its checksums hold
+        assert (r.status, r.generations) == ("max_generations", 40)
+        r.check_sums()

@@ -196,3 +196,16 @@ def fit_timing(f: h5py.File, path, n_ranks: int | None) -> None:
         sums = f[CHECKSUMS]
         n = min(sums.shape[0], t["rank_busy"].shape[0])
         sums[:n, len(f["populations"])] = checksums.rows_crc([t[k] for k in TIMING_ORDER], n)
+
+
+def set_text(f: h5py.File, key: str, value: str) -> None:
+    """Overwrite the text attribute ``key`` of ``f`` in place (a new one through
+    ``attrs``, which deletes and writes it again: several times the metadata work)."""
+    name = key.encode()
+    if h5py.h5a.exists(f.id, name):
+        attr = h5py.h5a.open(f.id, name)
+        ftype = attr.get_type()
+        if isinstance(ftype, h5py.h5t.TypeStringID) and ftype.is_variable_str():
+            attr.write(np.array(value, dtype=h5py.string_dtype()))
+            return
+    f.attrs[key] = value

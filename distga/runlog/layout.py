@@ -211,3 +211,12 @@ DAMAGED = (LookupError, OSError, RuntimeError, ValueError, TypeError)
 # what a resume reads of each population: every committed row of these (its cache is
 # rebuilt from them) and the total of ``new_analyses``; of the rest only the last RNG state
 RESUME_FIELDS = ("genomes", "objective", "constraints", "peaks", "diverged")
+
+
+def plain(v):
+    """An attribute's or a scalar dataset's value as a Python value (text, a number)."""
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v

@@ -23,6 +23,7 @@ from .layout import (
     PER_GENERATION,
     RESUME_FIELDS,
     RunLogError,
+    plain,
 )
 from .lock import locked
 
@@ -391,11 +392,3 @@ class RunReader:
         """The RNG state right after ``generation`` (1-based) of ``island``."""
         raw = self.f[f"populations/{island}/rng_state"][generation - 1]
         return json.loads(raw.rstrip(b"\0").decode())
-
-
-def plain(v):
-    if isinstance(v, bytes):
-        return v.decode()
-    if isinstance(v, np.generic):
-        return v.item()
-    return v

@@ -1,22 +1,20 @@
 """Write a run log: made complete, then appended to a generation at a time.
 
-File safety. The file is created with ``libver="latest"``, every dataset made
-up front, then switched to SWMR (single writer, multiple readers) mode, all under
-a temporary name beside it (``.NAME.XXXXXXXX.creating``) that is then renamed to
-the log's: the log appears complete or not at all. After
-a generation is appended, every dataset is flushed and only then the root
-``generations`` attribute is bumped and the file flushed again: SWMR orders the
-writes so that the file on disk is consistent at every moment, and readers
-trust only the first ``generations`` rows. Readers open with ``swmr=True``, so
-``distga info`` reads a running or a killed run. A killed writer leaves the
-superblock marked "open for writing"; ``repair`` (used by ``--resume``) copies
-the committed generations into a fresh file and renames it over the old one.
+File safety. The file is created with ``libver="latest"``, every dataset made up front, then
+switched to SWMR (single writer, multiple readers) mode, all under a temporary name beside
+it (``.NAME.XXXXXXXX.creating``) that is then renamed to the log's: the log appears complete
+or not at all. After a generation is appended, every dataset is flushed and only then the
+root ``generations`` attribute is bumped and the file flushed again: SWMR orders the writes
+so that the file on disk is consistent at every moment, and readers trust only the first
+``generations`` rows. Readers open with ``swmr=True``, so ``distga info`` reads a running or
+a killed run. A killed writer leaves the superblock marked "open for writing"; ``repair``
+(used by ``--resume``) copies the committed generations into a fresh file and renames it
+over the old one.
 
-A writer holds the log's lock (``lock``) from its creation or reopening to its close,
-and ``repair`` holds it while it works: no two processes write one log. Readers
-bound HDF5's retries of a damaged metadata block (``SWMR_READ_ATTEMPTS``), so a
-damaged file is an error, not a hang; ``RunReader.check_sums`` finds rows whose
-bytes changed after they were written.
+A writer holds the log's lock (``lock``) from its creation or reopening to its close, and
+``repair`` holds it while it works: no two processes write one log. Readers bound HDF5's
+retries of a damaged metadata block (``SWMR_READ_ATTEMPTS``), so a damaged file is an error,
+not a hang; ``RunReader.check_sums`` finds rows whose bytes changed after they were written.
 """
 
 from __future__ import annotations
@@ -332,8 +330,8 @@ class RunWriter:
     def set_status(self, status: str, stop_reason: str = "", flush: bool = True) -> None:
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}")
-        self._set_text("status", status)
-        self._set_text("stop_reason", stop_reason)
+        datasets.set_text(self.f, "status", status)
+        datasets.set_text(self.f, "stop_reason", stop_reason)
         if flush:
             self.f.flush()
 
@@ -349,18 +347,6 @@ class RunWriter:
     def set_analyses(self, analyses: int) -> None:
         """The root attribute ``analyses``: the run's analyses over every phase."""
         refinement.set_count(self.f, "analyses", analyses)
-
-    def _set_text(self, key: str, value: str) -> None:
-        """Overwrite the text attribute ``key`` in place (a new one through ``attrs``,
-        which deletes and writes it again: several times the metadata work)."""
-        name = key.encode()
-        if h5py.h5a.exists(self.f.id, name):
-            attr = h5py.h5a.open(self.f.id, name)
-            ftype = attr.get_type()
-            if isinstance(ftype, h5py.h5t.TypeStringID) and ftype.is_variable_str():
-                attr.write(np.array(value, dtype=h5py.string_dtype()))
-                return
-        self.f.attrs[key] = value
 
     def check_in_place(self) -> None:
         """Raise unless the log's path still names this file (not deleted, not replaced
