@@ -8,7 +8,15 @@ import subprocess
 import time
 
 import pytest
-from test_resume import JOB, _same_as_reference, _spawn, _wait_generations, reference, slow_run
+from test_resume import (
+    JOB,
+    SLOW_SETS,
+    _same_as_reference,
+    _spawn,
+    _wait_generations,
+    reference,
+    slow_run,
+)
 
 from distga.cli import main
 from distga.runlog import RunReader
@@ -17,9 +25,7 @@ pytestmark = pytest.mark.slow  # real processes: the whole suite runs these, the
 
 __all__ = ["reference", "slow_run"]  # test_resume's fixtures, shared
 
-# the job of test_resume's slow_run (the reference), as arguments after JOB
-SLOW = ["--seed", "4", "--quiet", "--set", "problem.repeat=30"]
-SLOW += ["--set", "ga.population=40", "--set", "ga.max_generations=40"]
+SLOW = SLOW_SETS  # the job of test_resume's slow_run (the reference), after JOB
 
 
 @pytest.fixture

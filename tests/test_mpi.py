@@ -87,15 +87,18 @@ from mpi4py import MPI
 from distga.problems import SuspensionProblem
 from distga.parallel import MasterWorkerEvaluator, serve
 from distga.parallel.protocol import THREAD_SECONDS
+def timed(f, x):
+    t0 = time.perf_counter()
+    f(x)
+    return time.perf_counter() - t0
 comm = MPI.COMM_WORLD
 repeat = None
 if comm.rank == 0:  # costly blocks (threaded, last chunk split) on a machine of any speed
     probe = SuspensionProblem("{variant}")
     x = np.tile(0.5 * (probe.lower + probe.upper), (probe.lanes, 1))
     probe.evaluate(x)
-    t0 = time.perf_counter()
-    probe.evaluate(x)
-    repeat = max(10, math.ceil(4 * THREAD_SECONDS / (time.perf_counter() - t0)))
+    block = min(timed(probe.evaluate, x) for _ in range(5))  # a busy moment reads longer
+    repeat = max(10, math.ceil(4 * THREAD_SECONDS / block))
 p = SuspensionProblem("{variant}", repeat=comm.bcast(repeat))
 if comm.rank == 0:
     try:
@@ -184,11 +187,12 @@ def test_exception_on_the_master_ends_the_job(tmp_path, small_run):
 
 
 THREAD_FAULT = """
-import threading
+import math, threading, time
 import numpy as np
 from mpi4py import MPI
 from distga.problems import SuspensionProblem
 from distga.parallel import MasterWorkerEvaluator, serve
+from distga.parallel.protocol import THREAD_SECONDS
 
 class Faulty(SuspensionProblem):  # fails in the master's own blocks, on its helper thread
     def evaluate(self, X):
@@ -197,7 +201,18 @@ class Faulty(SuspensionProblem):  # fails in the master's own blocks, on its hel
         return super().evaluate(X)
 
 comm = MPI.COMM_WORLD
-p = Faulty("active", repeat=10)
+repeat = None
+if comm.rank == 0:  # blocks well over the helper thread's threshold, on any machine
+    probe = SuspensionProblem("active")
+    x = np.tile(0.5 * (probe.lower + probe.upper), (probe.lanes, 1))
+    probe.evaluate(x)
+    block = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        probe.evaluate(x)
+        block.append(time.perf_counter() - t0)
+    repeat = max(10, math.ceil(4 * THREAD_SECONDS / min(block)))
+p = Faulty("active", repeat=comm.bcast(repeat))
 if comm.rank == 0:
     ev = MasterWorkerEvaluator(p, comm)
     ev.warm_up()

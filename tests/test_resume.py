@@ -47,13 +47,20 @@ def _wait_generations(path, k, proc, timeout=120):
     raise AssertionError("run did not progress")
 
 
+# some 15 new designs a generation, each 150 analyses long: 0.05-0.1 s a generation
+SLOW_REPEAT = 150
+# slow_run's job, as arguments after the paper job's file
+SLOW_SETS = ["--seed", "4", "--quiet", "--set", f"problem.repeat={SLOW_REPEAT}"]
+SLOW_SETS += ["--set", "ga.population=40", "--set", "ga.max_generations=40"]
+
+
 @pytest.fixture(scope="module")
 def slow_run(job_file):
-    """``run`` of the paper job at about 0.1 s a generation (repeat), so that signals land
+    """``run`` of the paper job at 0.05-0.1 s a generation (repeat), so that signals land
     mid-run: the arguments before ``--out``."""
     changes = {
         "seed": 4,
-        "problem": {"repeat": 30},
+        "problem": {"repeat": SLOW_REPEAT},
         "ga": {"population": 40, "max_generations": 40},
     }
     return ["run", str(job_file(changes)), "--quiet"]
@@ -258,7 +265,7 @@ def test_resume_refuses_a_run_whose_writer_is_alive_and_info_sees_it(
     import distga.runcheck as cli  # the checks before a run
 
     out = tmp_path / "live.h5"
-    p = _spawn([*slow_run, "--out", str(out), "--set", "problem.repeat=100"])
+    p = _spawn([*slow_run, "--out", str(out), "--set", "problem.repeat=1000"])
     try:
         _wait_generations(out, 1, p)
         assert main(["info", str(out)]) == 0

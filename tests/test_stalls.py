@@ -9,16 +9,22 @@ import time
 
 import pytest
 from mpi_util import REPO, rank_pid, stop_signal, wait_for_writer
-from test_resume import JOB, _same_as_reference, _spawn, _wait_generations, reference, slow_run
+from test_resume import (
+    JOB,
+    SLOW_SETS,
+    _same_as_reference,
+    _spawn,
+    _wait_generations,
+    reference,
+    slow_run,
+)
 
 from distga.cli import main
 from distga.runlog import RunReader
 
 __all__ = ["reference", "slow_run"]  # test_resume's fixtures, shared
 
-# the job of test_resume's slow_run (the reference), as arguments after JOB
-SLOW = ["--seed", "4", "--quiet", "--set", "problem.repeat=30"]
-SLOW += ["--set", "ga.population=40", "--set", "ga.max_generations=40"]
+SLOW = SLOW_SETS  # the job of test_resume's slow_run (the reference), after JOB
 
 
 def _writer_pid(out) -> int:
