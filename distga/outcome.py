@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .ga import Generation
+from .hybrid.elites import better
 from .runlog.layout import UNFINISHED, pack_rng_state, rng_state_text
 
 
@@ -88,7 +89,9 @@ def summary_lines(
         out += [f"  {n:>4s} = {v:.6g}" for n, v in zip(names, best["design"])]
     if refined is not None:
         feas = "feasible" if refined["feasible"] else "infeasible"
-        worse = best.get("generation", 0) and not _beats(refined, best)
+        worse = best.get("generation", 0) and not better(
+            refined["objective"], refined["constraints"], best["objective"], best["constraints"]
+        )
         out.append(
             f"refined f = {refined['objective']:.6g} ({feas}), off the grid"
             + (" (not better than the grid design)" if worse else "")
@@ -100,13 +103,6 @@ def summary_lines(
             "is false, or hybrid.evaluations was spent before it)"
         )
     return out
-
-
-def _beats(a: dict, b: dict) -> bool:
-    """Whether design record ``a`` is better than ``b``: feasibility first, then f."""
-    if a["feasible"] != b["feasible"]:
-        return bool(a["feasible"])
-    return a["objective"] < b["objective"]
 
 
 _EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt)\b")

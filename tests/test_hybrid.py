@@ -353,7 +353,8 @@ def test_a_hybrid_run_logs_its_refinement_and_reports_both_designs(tmp_path, ref
 
 def test_the_summary_says_which_design_is_better_and_why_there_is_no_refined_one():
     best = {"generation": 9, "objective": 0.37, "feasible": True, "design": [1.0]}
-    worse = {"objective": 0.38, "feasible": True, "design": [1.2]}
+    best["constraints"] = np.array([-0.1])
+    worse = {"objective": 0.38, "feasible": True, "design": [1.2], "constraints": np.array([0.0])}
     lines = summary_lines(["x"], best, "converged", "", 9, 100, None, worse, True)
     assert "refined f = 0.38 (feasible), off the grid (not better than the grid design)" in lines
     better_one = dict(worse, objective=0.36)
