@@ -198,6 +198,7 @@ def _info_lines(path) -> list[str]:
                 wall,
                 r.refined(),
                 r.refines,
+                " in its generations",
             ),
         ]
 

@@ -68,14 +68,16 @@ def summary_lines(
     seconds: float | None = None,
     refined: dict | None = None,
     refines: bool = False,
+    seconds_of: str = "",
 ) -> list[str]:
     """The run's summary: its status, its best grid design and (``refines``: a hybrid
-    run) its refined design off the grid, or why there is none."""
+    run) its refined design off the grid, or why there is none. ``seconds_of`` says what
+    ``seconds`` counts where it is not the whole run."""
     out = [
         f"status {status}"
         + (f" ({stop_reason})" if stop_reason else "")
         + f", {generations} generations, {analyses} analyses"
-        + (f", {seconds:.2f} s" if seconds is not None else "")
+        + (f", {seconds:.2f} s{seconds_of}" if seconds is not None else "")
     ]
     if best.get("generation", 0):
         feas = "feasible" if best["feasible"] else "infeasible"

@@ -7,6 +7,9 @@ from .config import Job, job_from_text
 from .records import logged_evaluation
 from .runlog import RunReader
 
+# problem keys that change what an analysis costs, not what it gives (``problem.repeat``)
+COST_ONLY = ("repeat",)
+
 
 def prefill(caches: list[FitnessCache], job: Job, paths) -> None:
     """Fill each of ``caches`` (one object listed twice is filled once) from earlier
@@ -32,11 +35,17 @@ def check_warm_log(job: Job, path) -> None:
     with RunReader(path) as r:
         other = job_from_text(r.job, stored=True)
         r.check_sums()  # a corrupted log would warm the cache with wrong results
-    theirs = (other.problem_spec(), other.ga_config().bits_per_variable, other.ga_config().gray)
-    mine = (job.problem_spec(), job.ga_config().bits_per_variable, job.ga_config().gray)
+    theirs, mine = _identity(other), _identity(job)
     if theirs != mine:
         raise ValueError(
             f"--warm-cache {path}: a different problem or encoding "
             f"({theirs[0]}, bits {theirs[1]}, gray {theirs[2]}; this job: {mine[0]}, "
             f"bits {mine[1]}, gray {mine[2]})"
         )
+
+
+def _identity(job: Job) -> tuple:
+    """What a log's analyses depend on: the problem (its cost keys aside) and the grid."""
+    spec = {k: v for k, v in job.problem_spec().items() if k not in COST_ONLY}
+    g = job.ga_config()
+    return spec, g.bits_per_variable, g.gray

@@ -226,10 +226,11 @@ def test_resume_refuses_a_conflicting_job_and_leaves_finished_runs_alone(tmp_pat
 
 def test_warm_cache_changes_only_the_number_of_analyses(tmp_path):
     quick = ["--set", "ga.population=30", "--set", "ga.max_generations=10", "--quiet"]
+    costly = ["--set", "problem.repeat=3"]
     a, b, c = tmp_path / "a.h5", tmp_path / "b.h5", tmp_path / "c.h5"
-    assert main(["run", JOB, "--out", str(a), "--seed", "1", *quick]) == 0
     assert main(["run", JOB, "--out", str(b), "--seed", "2", *quick]) == 0
-    assert (
+    assert main(["run", JOB, "--out", str(a), "--seed", "1", "--overwrite", *quick, *costly]) == 0
+    assert (  # a log of the same problem at another cost (repeat) serves as well
         main(["run", JOB, "--out", str(c), "--seed", "2", "--warm-cache", str(a), str(b), *quick])
         == 0
     )
@@ -243,8 +244,9 @@ def test_warm_cache_changes_only_the_number_of_analyses(tmp_path):
 @pytest.mark.slow
 def test_second_ctrl_c_ends_at_once_and_the_file_stays_readable(tmp_path, slow_run):
     out = tmp_path / "cc.h5"
-    # a generation of several seconds in one chunk: the first Ctrl-C must wait for it
-    p = _spawn([*slow_run, "--out", str(out), "--set", "problem.repeat=2000"])
+    # generations of 40 new designs, some 3 s each in one chunk: the first Ctrl-C must wait
+    slower = ["--set", "problem.repeat=3000", "--set", 'cache.scope="none"']
+    p = _spawn([*slow_run, "--out", str(out), *slower])
     _wait_generations(out, 1, p)
     p.send_signal(signal.SIGINT)
     time.sleep(1.3)  # past the 1 s in which a repeat counts as the same request
