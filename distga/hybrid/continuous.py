@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .elites import violation
+from .elites import beats, violation
 
 
 class BudgetSpent(Exception):
@@ -74,13 +74,6 @@ class Point:
                 self.best = (X[i].copy(), f, g.copy())
                 self.best_violation = v
                 self.improved = 0
-
-
-def beats(f_a: float, v_a: float, f_b: float, v_b: float) -> bool:
-    """``better`` on objectives and total violations already taken."""
-    if v_a > 0 or v_b > 0:
-        return v_a < v_b
-    return f_a < f_b
 
 
 def is_minimax(objective: float, peaks: np.ndarray | None) -> bool:

@@ -13,7 +13,11 @@ def violation(constraints: np.ndarray) -> np.ndarray:
 def better(f_a: float, g_a: np.ndarray, f_b: float, g_b: np.ndarray) -> bool:
     """Whether design a beats design b: feasibility first, then the objective (for two
     infeasible designs, the smaller total violation). NaN never wins."""
-    v_a, v_b = float(violation(g_a)), float(violation(g_b))
+    return beats(f_a, float(violation(g_a)), f_b, float(violation(g_b)))
+
+
+def beats(f_a: float, v_a: float, f_b: float, v_b: float) -> bool:
+    """``better`` on objectives and total violations already taken."""
     if v_a > 0 or v_b > 0:
         return v_a < v_b
     return bool(f_a < f_b)

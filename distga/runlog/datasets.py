@@ -131,7 +131,7 @@ def _best(b: h5py.Group, n_var: int, genome_length: int, n_constraints: int, n_p
         ("generation", np.int64),
         ("population", np.int64),
         ("feasible", np.bool_),
-        ("found_by", np.uint8),  # FOUND_BY: the GA, or the refinement's grid search
+        ("found_by", np.uint8),  # 0: the GA found it, 1: the refinement's grid search
     ):
         b.create_dataset(name, data=np.zeros((), dtype))
 

@@ -86,10 +86,11 @@ class Columns:
     def __init__(self, f: h5py.File) -> None:
         g = f[GROUP]
         self.f = f
-        # a log of an earlier version has no island column
+        # a log of an earlier version has no island column, and no checksums (none written)
         self.columns = [(n, g[n], h5py.h5t.py_create(g[n].dtype)) for n in COLUMNS if n in g]
-        if CHECKSUM in g:  # a log of an earlier version has none: none are written
-            self.columns.append((CHECKSUM, g[CHECKSUM], h5py.h5t.py_create(g[CHECKSUM].dtype)))
+        self.sums = None
+        if CHECKSUM in g:
+            self.sums = (CHECKSUM, g[CHECKSUM], h5py.h5t.py_create(g[CHECKSUM].dtype))
         r = f[REFINED]
         self.refined = {n: r[n] for n in ("design", "objective", "constraints", "feasible")}
 
@@ -99,14 +100,12 @@ class Columns:
         f = self.f
         start = int(f.attrs[MARKER])
         n = len(rows["objective"])
-        arrays = [
-            np.ascontiguousarray(rows[name], dtype=ds.dtype)
-            for name, ds, _ in self.columns
-            if name != CHECKSUM
-        ]
-        if self.columns[-1][0] == CHECKSUM:
+        columns = self.columns
+        arrays = [np.ascontiguousarray(rows[name], dtype=ds.dtype) for name, ds, _ in columns]
+        if self.sums is not None:
+            columns = [*columns, self.sums]
             arrays.append(checksums.rows_crc(arrays, n))
-        for (_, ds, mtype), arr in zip(self.columns, arrays):
+        for (_, ds, mtype), arr in zip(columns, arrays):
             tail = ds.shape[1:]
             dsid = ds.id
             dsid.set_extent((start + n, *tail))
@@ -130,15 +129,7 @@ class Columns:
 
     def trim(self) -> None:
         """Cut the rows past the marker (``trim``)."""
-        n = int(self.f.attrs[MARKER])
-        for _, ds, _ in self.columns:
-            if ds.shape[0] != n:
-                ds.resize(n, axis=0)
-
-
-def append(f: h5py.File, rows: dict, analyses: int) -> int:
-    """``Columns(f).append(rows, analyses)``: one batch."""
-    return Columns(f).append(rows, analyses)
+        trim(self.f)
 
 
 def trim(f: h5py.File) -> None:
