@@ -167,7 +167,7 @@ def _quadratic(X):
 
 def test_slsqp_refine_finds_the_constrained_optimum_off_the_grid():
     lo, hi = np.zeros(2), np.ones(2)
-    r = slsqp_refine(np.array([0.9, 0.9]), lo, hi, _quadratic, lambda: False)
+    (r,) = slsqp_refine(np.array([[0.9, 0.9]]), lo, hi, _quadratic, lambda: False)
     assert np.allclose(r[0], [0.2, 0.6], atol=1e-4) and r[2][0] <= 0
 
 
@@ -186,8 +186,38 @@ def test_the_epigraph_form_reaches_the_minimum_of_a_maximum():
     X, Y = np.meshgrid(x, x)
     e = _two_peaks(np.column_stack([X.ravel(), Y.ravel()]))
     brute = e.objective[e.constraints[:, 0] <= 0].min()
-    r = slsqp_refine(np.array([0.05, 0.95]), np.zeros(2), np.ones(2), _two_peaks, lambda: False)
+    box = np.zeros(2), np.ones(2)
+    (r,) = slsqp_refine(np.array([[0.05, 0.95]]), *box, _two_peaks, lambda: False)
     assert r[2][0] <= 0 and r[1] <= brute + 1e-7
+
+
+def test_starts_in_lockstep_share_batches_and_each_ends_as_it_would_alone():
+    starts = np.array([[0.05, 0.95], [0.9, 0.9], [0.5, 0.1]])
+    sizes = []
+
+    def counted(X):
+        sizes.append(len(X))
+        return _two_peaks(X)
+
+    box = np.zeros(2), np.ones(2)
+    together = slsqp_refine(starts, *box, counted, lambda: False)
+    rounds, sizes = len(sizes), []
+    alone = [slsqp_refine(s[None], *box, counted, lambda: False)[0] for s in starts]
+    for a, b in zip(together, alone):
+        assert np.array_equal(a[0], b[0]) and a[1] == b[1] and np.array_equal(a[2], b[2])
+    assert rounds < len(sizes) and max(sizes) <= 3  # alone: one start's requests a batch
+
+
+def test_lockstep_starts_stop_together_once_the_evaluations_are_spent():
+    asked = []
+
+    def counted(X):
+        asked.append(len(X))
+        return _two_peaks(X)
+
+    starts = np.array([[0.05, 0.95], [0.9, 0.9]])
+    slsqp_refine(starts, np.zeros(2), np.ones(2), counted, lambda: sum(asked) >= 10)
+    assert sum(asked[:-1]) < 10 <= sum(asked)  # the round that spends them is the last
 
 
 def test_elite_archive_keeps_the_best_distinct_feasible_designs():
@@ -390,16 +420,21 @@ def test_an_interrupted_refinement_resumes_to_the_uninterrupted_result(tmp_path,
     job = load_job(JOB, seed=3)
     out = tmp_path / "cut.h5"
     calls = []
+    rows = reference[0]
+    continuous = rows["step"][rows["phase"] == PHASES.index("continuous")]
+    cut = int(rows["generation"].max()) + 1 + int(np.median(continuous))
 
     def stop():  # once per generation, then once per refinement batch: stop mid-refinement
         calls.append(1)
-        return len(calls) > 120
+        return len(calls) > cut
 
     ev = SerialEvaluator(make_problem(job.problem_spec()))
     r = Runner(job, ev, out, quiet=True, stop_requested=stop).run()
     assert r.status == "interrupted"
     with RunReader(out) as log:
         assert 0 < int(log.attrs["refinement_rows"]) and log.refined() is None
+        phases = log.refinement()["phase"]
+        assert PHASES.index("continuous") in phases and PHASES.index("regrid") not in phases
         assert log.attrs["stop_reason"] == "signal (refinement batch in flight dropped)"
     ev = SerialEvaluator(make_problem(job.problem_spec()))
     r = Runner(job, ev, out, quiet=True).run(resume=True)
@@ -515,10 +550,13 @@ def test_an_island_refinement_stopped_in_its_second_island_resumes_to_the_same_r
     job = load_job(island_job)
     out = tmp_path / "cut.h5"
     calls = []
+    rows = island_reference[0]
+    second = len(np.unique(rows["step"][rows["island"] == 1]))
+    cut = 12 + len(np.unique(rows["step"][rows["island"] == 0])) + second // 2
 
-    def stop():  # once a generation, then once a refinement batch
+    def stop():  # once a generation, then once a refinement batch: mid second island
         calls.append(1)
-        return len(calls) > 12 + 70
+        return len(calls) > cut
 
     r = _island_runner(job, out, stop).run()
     assert r.status == "interrupted"

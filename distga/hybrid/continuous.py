@@ -1,39 +1,35 @@
-"""A bounded, constrained local refinement off the grid: SLSQP on the unit box.
+"""A bounded, constrained local refinement off the grid: SLSQP on the unit box, from
+several starts in lockstep.
 
-SciPy's SLSQP drives the search; its objective and constraint Jacobians are forward
-differences, each a batch of n_var designs handed to ``evaluate`` in one call (spread
-over the ranks). Where the objective is the largest of the problem's ``peaks`` (the
-suspension's per-profile maxima), SLSQP works on the smooth epigraph form instead:
-minimise t subject to peak_j(x) <= t and g(x) <= 0, since at the optimum several peaks
-are equal and the maximum has a kink there. Everything is a pure function of the
-evaluations: replaying the logged ones reproduces the search exactly.
+Each start is one SLSQP run (SciPy's solver, driven by reverse communication: it says
+whether it needs the objective and constraints at its point, or their Jacobians there).
+A round gathers what every live start needs, a line-search point or the n_var designs
+of a forward-difference Jacobian, into one batch for ``evaluate`` (spread over the
+ranks), so the batches are as large as the starts together make them. Where the
+objective is the largest of the problem's ``peaks`` (the suspension's per-profile
+maxima), a run works on the smooth epigraph form instead: minimise t subject to
+peak_j(x) <= t and g(x) <= 0, since at the optimum several peaks are equal and the
+maximum has a kink there. Everything is a pure function of the evaluations: replaying
+the logged ones reproduces the search exactly.
 """
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 
 import numpy as np
 
 from .elites import beats, violation
 
-
-class BudgetSpent(Exception):
-    """The refinement's evaluations are used up."""
-
-
-class Stalled(Exception):
-    """The local run has not improved its best design for ``patience`` iterations."""
+# a run's request: the designs it needs analysed; it is sent back their (F, G, P)
+Request = Generator[np.ndarray, tuple, object]
 
 
 class Point:
     """The evaluations of one local run, in the unit box, with the best design seen."""
 
-    def __init__(self, lower, upper, evaluate: Callable[[np.ndarray], object], spent) -> None:
+    def __init__(self, lower, upper) -> None:
         self.lower, self.width = lower, upper - lower
-        self.evaluate = evaluate
-        self.spent = spent  # () -> bool: stop before the next batch
         self.seen: dict[bytes, tuple[float, np.ndarray, np.ndarray]] = {}
         self.best: tuple[np.ndarray, float, np.ndarray] | None = None
         self.best_violation = 0.0
@@ -42,31 +38,27 @@ class Point:
     def designs(self, U: np.ndarray) -> np.ndarray:
         return self.lower + self.width * np.minimum(np.maximum(U, 0.0), 1.0)  # np.clip's
 
-    def values(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Objective, constraints and peaks at the rows of ``U``; unseen rows in one batch."""
-        X = self.designs(np.atleast_2d(U))
+    def ask(self, U: np.ndarray) -> Request:
+        """Objective, constraints and peaks at the rows of ``U`` (2-D); the rows not seen
+        yet are yielded as one request."""
+        X = self.designs(U)
         keys = [x.tobytes() for x in X]
         first: dict[bytes, int] = {}  # the first row of each design not seen yet
         for i, k in enumerate(keys):
             if k not in self.seen:
                 first.setdefault(k, i)
         if first:
-            if self.spent():
-                raise BudgetSpent
-            self._add(X, keys, list(first.values()))
+            todo = list(first.values())
+            self.keep(X, keys, todo, (yield X[todo]))
         if len(keys) == 1:
             f, g, p = self.seen[keys[0]]
             return np.array([f]), g[None], p[None]
         rows = [self.seen[k] for k in keys]
         return tuple(np.array(c) for c in zip(*rows))
 
-    def _add(self, X: np.ndarray, keys: list[bytes], todo: list[int]) -> None:
-        """Analyse rows ``todo`` of ``X`` in one batch; keep them and the best design."""
-        e = self.evaluate(X[todo])
-        F = np.asarray(e.objective, np.float64)
-        G = np.asarray(e.constraints, np.float64).reshape(len(todo), -1)
-        peaks = getattr(e, "peaks", None)
-        P = F[:, None] if peaks is None else np.asarray(peaks, np.float64).reshape(len(todo), -1)
+    def keep(self, X: np.ndarray, keys: list[bytes], todo: list[int], got: tuple) -> None:
+        """Keep the evaluations ``got`` = (F, G, P) of rows ``todo`` and the best design."""
+        F, G, P = got
         V = violation(G).tolist()  # ``better``'s order, its violations taken once a batch
         for i, f, g, p, v in zip(todo, F.tolist(), G, P, V):
             self.seen[keys[i]] = (f, g, p)
@@ -83,7 +75,7 @@ def is_minimax(objective: float, peaks: np.ndarray | None) -> bool:
 
 
 def slsqp_refine(
-    start: np.ndarray,
+    starts: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
     evaluate: Callable[[np.ndarray], object],
@@ -92,85 +84,137 @@ def slsqp_refine(
     max_iterations: int = 100,
     patience: int = 0,
     path: list | None = None,
-) -> tuple[np.ndarray, float, np.ndarray] | None:
-    """Refine ``start`` (a design) inside [lower, upper] subject to g <= 0; the best
-    design seen (feasibility first) as (design, objective, constraints), or None if
-    nothing was evaluated. Stops when SLSQP converges, ``spent()`` turns true, or (with
-    ``patience``) after that many iterations without a better design. ``path``, a list,
-    gets the design of every iterate (where a difference batch is taken)."""
-    p = Point(np.asarray(lower, float), np.asarray(upper, float), evaluate, spent)
-    n = len(start)
-    u0 = np.clip((np.asarray(start, float) - p.lower) / p.width, 0.0, 1.0)
+) -> list[tuple[np.ndarray, float, np.ndarray] | None]:
+    """Refine each row of ``starts`` (designs) inside [lower, upper] subject to g <= 0,
+    the runs in lockstep, a round of requests one call of ``evaluate``. Returns each
+    start's best design seen (feasibility first) as (design, objective, constraints), or
+    None where nothing was evaluated. A run stops when SLSQP ends (converged or
+    ``max_iterations``) or, with ``patience``, after that many iterations without a
+    better design; all stop once ``spent()`` turns true (checked before each round).
+    ``path``, a list, gets the design of every iterate (where a Jacobian is taken)."""
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    points = [Point(lower, upper) for _ in starts]
+    runs = [
+        _run(
+            p,
+            np.clip((np.asarray(s, float) - lower) / (upper - lower), 0.0, 1.0),
+            fd_step,
+            max_iterations,
+            patience,
+            path,
+        )
+        for p, s in zip(points, starts)
+    ]
+    asks = {}
+    for i in range(len(runs)):
+        _advance(runs, asks, i, None)
+    while asks and not spent():
+        order = sorted(asks)
+        e = evaluate(np.vstack([asks[i] for i in order]))
+        F = np.asarray(e.objective, np.float64)
+        G = np.asarray(e.constraints, np.float64).reshape(len(F), -1)
+        peaks = getattr(e, "peaks", None)
+        P = F[:, None] if peaks is None else np.asarray(peaks, np.float64).reshape(len(F), -1)
+        at = 0
+        for i in order:
+            k = len(asks[i])
+            _advance(runs, asks, i, (F[at : at + k], G[at : at + k], P[at : at + k]))
+            at += k
+    return [p.best for p in points]
 
-    def differences(u):
-        """Forward-difference Jacobians of (objective, constraints, peaks) at ``u``."""
+
+def _advance(runs, asks: dict, i: int, got) -> None:
+    """Send run ``i`` its evaluations (None: start it); keep its next request."""
+    try:
+        asks[i] = runs[i].send(got)
+    except StopIteration:
+        asks.pop(i, None)
+
+
+def _slsqp():
+    """SciPy's SLSQP step (reverse communication), imported when first needed: SciPy
+    takes most of a second, and most runs never refine."""
+    try:
+        from scipy.optimize._slsqplib import slsqp
+    except ImportError as e:  # the C solver of SciPy 1.16 and later
+        raise ImportError(f"the continuous refinement needs SciPy >= 1.16 ({e})") from None
+    return slsqp
+
+
+def _run(p: Point, u0, fd_step, max_iterations, patience, path) -> Request:
+    """One SLSQP run from ``u0`` (unit box), as a generator of requests (``Point.ask``)."""
+    slsqp = _slsqp()
+    n = len(u0)
+    f0, g0, peaks0 = yield from p.ask(u0[None])
+    epigraph = is_minimax(float(f0[0]), peaks0[0])
+    top = peaks0.shape[1] if epigraph else 0  # rows t - peak_j >= 0 first, then -g >= 0
+    s = _Solver(n + epigraph, top + g0.shape[1], max_iterations)
+    if epigraph:  # z = (u, t): t unbounded
+        s.xu[n] = s.xl[n] = np.nan
+        s.x[:n], s.x[n] = u0, f0[0]
+        s.grad[n] = 1.0
+    else:
+        s.x[:] = u0
+
+    def values(z):
+        f, g, pk = yield from p.ask(z[None, :n])
+        s.d[top:] = -g[0]
+        if epigraph:
+            s.d[:top] = z[n] - pk[0]
+            return float(z[n])
+        return float(f[0])
+
+    def jacobians(z):
         p.improved += 1
         if patience and p.improved > patience:
-            raise Stalled
-        u = np.clip(u, 0.0, 1.0)
+            return False
+        u = np.clip(z[:n], 0.0, 1.0)
         if path is not None:
             path.append(p.designs(u))
         h = np.where(u + fd_step <= 1.0, fd_step, -fd_step)  # stay inside the box
-        vals = p.values(np.vstack([u, u + np.diag(h)]))
-        return [((v[1:] - v[0]).reshape(n, -1) / h[:, None]).T for v in vals]
+        V = yield from p.ask(np.vstack([u, u + np.diag(h)]))
+        jf, jg, jp = (((v[1:] - v[0]).reshape(n, -1) / h[:, None]).T for v in V)
+        s.C[top:, :n] = -jg
+        if epigraph:
+            s.C[:top, :n], s.C[:top, n] = -jp, 1.0
+        else:
+            s.grad[:] = jf[0]
+        return True
 
-    try:
-        f0, _, peaks0 = p.values(u0)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            if is_minimax(float(f0[0]), peaks0[0]):
-                _epigraph(p, u0, float(f0[0]), differences, max_iterations)
-            else:
-                _plain(p, u0, differences, max_iterations)
-    except (BudgetSpent, Stalled):
-        pass
-    return p.best
-
-
-def _plain(p: Point, u0, differences, max_iterations: int) -> None:
-    """SLSQP on min f(u) s.t. g(u) <= 0, 0 <= u <= 1."""
-    # imported here: SciPy takes most of a second, and most runs never refine
-    from scipy.optimize import minimize
-
-    n = len(u0)
-    minimize(
-        lambda u: float(p.values(u)[0][0]),
-        u0,
-        jac=lambda u: differences(u)[0][0],
-        method="SLSQP",
-        bounds=[(0.0, 1.0)] * n,
-        constraints=[
-            {
-                "type": "ineq",
-                "fun": lambda u: -p.values(u)[1][0],
-                "jac": lambda u: -differences(u)[1],
-            }
-        ],
-        options={"maxiter": max_iterations, "ftol": 1e-12},
-    )
+    fx = yield from values(s.x)
+    if not (yield from jacobians(s.x)):
+        return
+    while True:
+        slsqp(s.state, fx, s.grad, s.C, s.d, s.x, s.mult, s.xl, s.xu, s.buffer, s.indices)
+        mode = s.state["mode"]
+        if mode == 1:
+            fx = yield from values(s.x)
+        elif mode == -1:
+            if not (yield from jacobians(s.x)):
+                return
+        else:
+            return
 
 
-def _epigraph(p: Point, u0, t0: float, differences, max_iterations: int) -> None:
-    """SLSQP on min t s.t. peak_j(u) <= t, g(u) <= 0, 0 <= u <= 1, over z = (u, t)."""
-    from scipy.optimize import minimize
+class _Solver:
+    """SLSQP's state and work arrays for nz variables in [0, 1] and m inequalities
+    c(z) >= 0 (as SciPy's ``minimize`` sets them up, with ftol 1e-12)."""
 
-    n = len(u0)
-
-    def cons(z):
-        _, g, pk = p.values(z[:n])
-        return np.concatenate([z[n] - pk[0], -g[0]])
-
-    def cons_jac(z):
-        _, jg, jp = differences(z[:n])
-        top = np.hstack([-jp, np.ones((jp.shape[0], 1))])
-        return np.vstack([top, np.hstack([-jg, np.zeros((jg.shape[0], 1))])])
-
-    minimize(
-        lambda z: float(z[n]),
-        np.append(u0, t0),
-        jac=lambda z: np.eye(n + 1)[n],
-        method="SLSQP",
-        bounds=[(0.0, 1.0)] * n + [(None, None)],
-        constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
-        options={"maxiter": max_iterations, "ftol": 1e-12},
-    )
+    def __init__(self, nz: int, m: int, max_iterations: int) -> None:
+        acc = 1e-12
+        self.state = dict.fromkeys(("alpha", "f0", "gs", "h1", "h2", "h3", "h4", "t", "t0"), 0.0)
+        self.state.update(acc=acc, tol=10.0 * acc, itermax=int(max_iterations), m=m, n=nz)
+        self.state.update(dict.fromkeys(("exact", "inconsistent", "reset", "iter", "line"), 0))
+        self.state.update(meq=0, mode=0)
+        n = nz
+        size = n * (n + 1) // 2 + 3 * m * n + 9 * m + 8 * n * n + 35 * n + 28  # SciPy's, meq 0
+        if m == 0:
+            size += 2 * n * (n + 1)
+        self.buffer = np.zeros(max(size, 1))
+        self.indices = np.zeros(max(m + 2 * n + 2, 1), dtype=np.int32)
+        self.mult = np.zeros(max(1, m + 2 * n + 2))
+        self.C = np.zeros((max(1, m), n), order="F")
+        self.d = np.zeros(max(1, m))
+        self.x = np.zeros(n)
+        self.grad = np.zeros(n)
+        self.xl, self.xu = np.zeros(n), np.ones(n)

@@ -4,8 +4,8 @@ Pseudocode of ``refine``::
 
     elites  <- the GA's best distinct designs (EliteArchive)
     grid    <- grid_search from each elite                        # phase "grid"
-    for each distinct grid result, best first, while evaluations remain:
-        refined <- slsqp_refine from it, off the grid              # phase "continuous"
+    refined <- slsqp_refine from the distinct grid results, in lockstep, while
+               evaluations remain, off the grid                    # phase "continuous"
     grid    <- grid_search (moving pairs of variables too) from the best of the grid
                points nearest the SLSQP iterates and the corners of the refined
                design's cell (one batch)                                # phase "regrid"
@@ -230,8 +230,9 @@ def _regrid_start(grid: Encoding, design: np.ndarray, path: list, evaluate_level
 
 
 def _continuous(found, grid: Encoding, config: HybridConfig, ev, asked, path: list):
-    """SLSQP from the distinct grid results, best first; each start may ask for an equal
-    share of the evaluations left (``asked()``: those asked for so far)."""
+    """SLSQP from the distinct grid results, best first, in lockstep (a round of all
+    live starts one batch) until they end or the evaluations are spent (``asked()``:
+    those asked for so far); the best refined design."""
     starts, seen = [], set()
     order = rank(np.array([f for _, f, _ in found]), np.array([g for _, _, g in found]))
     for i in order:
@@ -240,23 +241,21 @@ def _continuous(found, grid: Encoding, config: HybridConfig, ev, asked, path: li
             seen.add(key)
             starts.append(found[i])
     starts = starts[: config.starts]
+    if not starts or asked() >= config.evaluations:
+        return None
+    results = slsqp_refine(
+        np.array([grid.values(L) for L, _, _ in starts]),
+        grid.lower,
+        grid.upper,
+        ev,
+        lambda: asked() >= config.evaluations,
+        config.fd_step,
+        config.max_iterations,
+        config.patience,
+        path,
+    )
     refined = None
-    for k, (L, _, _) in enumerate(starts):
-        left = config.evaluations - asked()
-        if left <= 0:
-            break
-        cap = asked() + left // (len(starts) - k)
-        r = slsqp_refine(
-            grid.values(L),
-            grid.lower,
-            grid.upper,
-            ev,
-            lambda cap=cap: asked() >= cap,
-            config.fd_step,
-            config.max_iterations,
-            config.patience,
-            path,
-        )
+    for r in results:
         if r is not None and (refined is None or better(r[1], r[2], refined[1], refined[2])):
             refined = r
     return refined
