@@ -148,6 +148,12 @@ def study(variant: str, seeds: range, logs: Path, big: int) -> dict[str, list[di
     return out
 
 
+def grid_median(values: list[float]) -> float:
+    """The median of the runs' grid designs; NaN for peers that have none."""
+    v = np.asarray(values, float)
+    return float(np.median(v[np.isfinite(v)])) if np.isfinite(v).any() else float("nan")
+
+
 def main() -> None:
     p = parser(__doc__, runs=False)
     p.add_argument("--seeds", type=int, default=10, help="seeds 1..N (default 10)")
@@ -175,7 +181,7 @@ def main() -> None:
                     name,
                     float(np.median(final)),
                     float(final.min()),
-                    float(np.nanmedian([r["grid"] for r in runs])),
+                    grid_median([r["grid"] for r in runs]),
                     int(np.median([r["analyses"] for r in runs])),
                     len(runs),
                 ]

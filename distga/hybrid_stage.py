@@ -208,7 +208,7 @@ class HybridStage:
 
     def _track(self, phase, e: Evaluation, analysed, seconds, line: bool) -> None:
         """Keep the phase's best and its counts; one progress line a grid sweep or a
-        continuous iteration (its difference batch)."""
+        round of the continuous starts (a batch of more than one design)."""
         if phase != self.phase:
             self.phase, self.phase_best, self.phase_counts = phase, None, [0, 0, 0.0]
         if not len(e.objective):
