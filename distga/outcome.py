@@ -102,7 +102,7 @@ def summary_lines(
     elif refines and status.split()[0] not in UNFINISHED:
         out.append(
             "no refined design off the grid: no continuous phase ran (hybrid.continuous "
-            "is false, or hybrid.evaluations was spent before it)"
+            "is false, hybrid.starts is 0, or hybrid.evaluations was spent before it)"
         )
     return out
 

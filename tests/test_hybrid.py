@@ -191,6 +191,23 @@ def test_the_epigraph_form_reaches_the_minimum_of_a_maximum():
     assert r[2][0] <= 0 and r[1] <= brute + 1e-7
 
 
+def test_slsqp_refine_takes_a_problem_without_constraints():
+    def bowl(X):
+        X = np.atleast_2d(X)
+        peaks = np.column_stack([(X[:, 0] - 0.2) ** 2 + X[:, 1], (X[:, 0] - 0.8) ** 2 + X[:, 1]])
+        return SimpleNamespace(objective=peaks.max(axis=1), constraints=X[:, :0], peaks=peaks)
+
+    def plain(X):
+        e = bowl(X)
+        return SimpleNamespace(objective=e.peaks[:, 0], constraints=e.constraints)
+
+    box = np.zeros(2), np.ones(2)
+    (r,) = slsqp_refine(np.array([[0.9, 0.9]]), *box, plain, lambda: False)
+    assert np.allclose(r[0], [0.2, 0.0], atol=1e-4) and r[2].shape == (0,)
+    (r,) = slsqp_refine(np.array([[0.9, 0.9]]), *box, bowl, lambda: False)
+    assert np.allclose(r[0], [0.5, 0.0], atol=1e-4) and abs(r[1] - 0.09) < 1e-7
+
+
 def test_starts_in_lockstep_share_batches_and_each_ends_as_it_would_alone():
     starts = np.array([[0.05, 0.95], [0.9, 0.9], [0.5, 0.1]])
     sizes = []

@@ -148,7 +148,8 @@ def _run(p: Point, u0, fd_step, max_iterations, patience, path) -> Request:
     f0, g0, peaks0 = yield from p.ask(u0[None])
     epigraph = is_minimax(float(f0[0]), peaks0[0])
     top = peaks0.shape[1] if epigraph else 0  # rows t - peak_j >= 0 first, then -g >= 0
-    s = _Solver(n + epigraph, top + g0.shape[1], max_iterations)
+    m = top + g0.shape[1]  # SLSQP's arrays keep a row where m is 0
+    s = _Solver(n + epigraph, m, max_iterations)
     if epigraph:  # z = (u, t): t unbounded
         s.xu[n] = s.xl[n] = np.nan
         s.x[:n], s.x[n] = u0, f0[0]
@@ -158,7 +159,7 @@ def _run(p: Point, u0, fd_step, max_iterations, patience, path) -> Request:
 
     def values(z):
         f, g, pk = yield from p.ask(z[None, :n])
-        s.d[top:] = -g[0]
+        s.d[top:m] = -g[0]
         if epigraph:
             s.d[:top] = z[n] - pk[0]
             return float(z[n])
@@ -174,7 +175,7 @@ def _run(p: Point, u0, fd_step, max_iterations, patience, path) -> Request:
         h = np.where(u + fd_step <= 1.0, fd_step, -fd_step)  # stay inside the box
         V = yield from p.ask(np.vstack([u, u + np.diag(h)]))
         jf, jg, jp = (((v[1:] - v[0]).reshape(n, -1) / h[:, None]).T for v in V)
-        s.C[top:, :n] = -jg
+        s.C[top:m, :n] = -jg
         if epigraph:
             s.C[:top, :n], s.C[:top, n] = -jp, 1.0
         else:
