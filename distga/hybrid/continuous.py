@@ -21,7 +21,7 @@ import numpy as np
 
 from .elites import beats, violation
 
-# a run's request: the designs it needs analysed; it is sent back their (F, G, P)
+# a run's request: the designs it needs analysed; it is sent back their (F, G, P, V)
 Request = Generator[np.ndarray, tuple, object]
 
 
@@ -38,6 +38,17 @@ class Point:
     def designs(self, U: np.ndarray) -> np.ndarray:
         return self.lower + self.width * np.minimum(np.maximum(U, 0.0), 1.0)  # np.clip's
 
+    def ask_one(self, u: np.ndarray) -> Request:
+        """(f, g, peaks) at the point ``u``; a request if it is not seen yet."""
+        x = self.designs(u)
+        k = x.tobytes()
+        r = self.seen.get(k)
+        if r is None:
+            F, G, P, V = yield x[None]
+            self.keep(x, k, F[0], G[0], P[0], V[0])
+            r = self.seen[k]
+        return r
+
     def ask(self, U: np.ndarray) -> Request:
         """Objective, constraints and peaks at the rows of ``U`` (2-D); the rows not seen
         yet are yielded as one request."""
@@ -49,23 +60,36 @@ class Point:
                 first.setdefault(k, i)
         if first:
             todo = list(first.values())
-            self.keep(X, keys, todo, (yield X[todo]))
-        if len(keys) == 1:
-            f, g, p = self.seen[keys[0]]
-            return np.array([f]), g[None], p[None]
+            F, G, P, V = yield X[todo]
+            for j, i in enumerate(todo):
+                self.keep(X[i], keys[i], F[j], G[j], P[j], V[j])
         rows = [self.seen[k] for k in keys]
         return tuple(np.array(c) for c in zip(*rows))
 
-    def keep(self, X: np.ndarray, keys: list[bytes], todo: list[int], got: tuple) -> None:
-        """Keep the evaluations ``got`` = (F, G, P) of rows ``todo`` and the best design."""
-        F, G, P = got
-        V = violation(G).tolist()  # ``better``'s order, its violations taken once a batch
-        for i, f, g, p, v in zip(todo, F.tolist(), G, P, V):
-            self.seen[keys[i]] = (f, g, p)
-            if self.best is None or beats(f, v, self.best[1], self.best_violation):
-                self.best = (X[i].copy(), f, g.copy())
-                self.best_violation = v
-                self.improved = 0
+    def differences(self, u: np.ndarray, x0: np.ndarray, h: np.ndarray) -> Request:
+        """Forward-difference Jacobians of (f, g, peaks) at ``u`` (design ``x0``), steps
+        ``h``: a request for the n designs u + h_i e_i, as ``ask`` would make it."""
+        U = u + np.diag(h)
+        X = self.designs(U)
+        keys = [x.tobytes() for x in X]
+        base, seen = self.seen.get(x0.tobytes()), self.seen
+        if base is None or len(set(keys)) < len(keys) or any(k in seen for k in keys):
+            V = yield from self.ask(np.vstack([u, U]))  # the general case, rare
+            return [((v[1:] - v[0]).reshape(len(h), -1) / h[:, None]).T for v in V]
+        F, G, P, V = yield X
+        for j, k in enumerate(keys):
+            self.keep(X[j], k, F[j], G[j], P[j], V[j])
+        f0, g0, p0 = base
+        h = h[:, None]
+        return ((np.array(F) - f0)[:, None] / h).T, ((G - g0) / h).T, ((P - p0) / h).T
+
+    def keep(self, x: np.ndarray, key: bytes, f: float, g, p, v: float) -> None:
+        """Keep design ``x``'s evaluation (``v``: its total violation), and the best."""
+        self.seen[key] = (f, g, p)
+        if self.best is None or beats(f, v, self.best[1], self.best_violation):
+            self.best = (x.copy(), f, g.copy())
+            self.best_violation = v
+            self.improved = 0
 
 
 def is_minimax(objective: float, peaks: np.ndarray | None) -> bool:
@@ -115,10 +139,12 @@ def slsqp_refine(
         G = np.asarray(e.constraints, np.float64).reshape(len(F), -1)
         peaks = getattr(e, "peaks", None)
         P = F[:, None] if peaks is None else np.asarray(peaks, np.float64).reshape(len(F), -1)
+        f, v = F.tolist(), violation(G).tolist()  # ``better``'s order, once a round
         at = 0
         for i in order:
             k = len(asks[i])
-            _advance(runs, asks, i, (F[at : at + k], G[at : at + k], P[at : at + k]))
+            got = (f[at : at + k], G[at : at + k], P[at : at + k], v[at : at + k])
+            _advance(runs, asks, i, got)
             at += k
     return [p.best for p in points]
 
@@ -145,36 +171,36 @@ def _run(p: Point, u0, fd_step, max_iterations, patience, path) -> Request:
     """One SLSQP run from ``u0`` (unit box), as a generator of requests (``Point.ask``)."""
     slsqp = _slsqp()
     n = len(u0)
-    f0, g0, peaks0 = yield from p.ask(u0[None])
-    epigraph = is_minimax(float(f0[0]), peaks0[0])
-    top = peaks0.shape[1] if epigraph else 0  # rows t - peak_j >= 0 first, then -g >= 0
-    m = top + g0.shape[1]  # SLSQP's arrays keep a row where m is 0
+    f0, g0, peaks0 = yield from p.ask_one(u0)
+    epigraph = is_minimax(f0, peaks0)
+    top = len(peaks0) if epigraph else 0  # rows t - peak_j >= 0 first, then -g >= 0
+    m = top + len(g0)  # SLSQP's arrays keep a row where m is 0
     s = _Solver(n + epigraph, m, max_iterations)
     if epigraph:  # z = (u, t): t unbounded
         s.xu[n] = s.xl[n] = np.nan
-        s.x[:n], s.x[n] = u0, f0[0]
+        s.x[:n], s.x[n] = u0, f0
         s.grad[n] = 1.0
     else:
         s.x[:] = u0
 
     def values(z):
-        f, g, pk = yield from p.ask(z[None, :n])
-        s.d[top:m] = -g[0]
+        f, g, pk = yield from p.ask_one(z[:n])
+        s.d[top:m] = -g
         if epigraph:
-            s.d[:top] = z[n] - pk[0]
+            s.d[:top] = z[n] - pk
             return float(z[n])
-        return float(f[0])
+        return f
 
     def jacobians(z):
         p.improved += 1
         if patience and p.improved > patience:
             return False
         u = np.clip(z[:n], 0.0, 1.0)
+        x0 = p.designs(u)
         if path is not None:
-            path.append(p.designs(u))
+            path.append(x0)
         h = np.where(u + fd_step <= 1.0, fd_step, -fd_step)  # stay inside the box
-        V = yield from p.ask(np.vstack([u, u + np.diag(h)]))
-        jf, jg, jp = (((v[1:] - v[0]).reshape(n, -1) / h[:, None]).T for v in V)
+        jf, jg, jp = yield from p.differences(u, x0, h)
         s.C[top:m, :n] = -jg
         if epigraph:
             s.C[:top, :n], s.C[:top, n] = -jp, 1.0
