@@ -75,13 +75,14 @@ class Point:
         base, seen = self.seen.get(x0.tobytes()), self.seen
         if base is None or len(set(keys)) < len(keys) or any(k in seen for k in keys):
             V = yield from self.ask(np.vstack([u, U]))  # the general case, rare
-            return [((v[1:] - v[0]).reshape(len(h), -1) / h[:, None]).T for v in V]
-        F, G, P, V = yield X
-        for j, k in enumerate(keys):
-            self.keep(X[j], k, F[j], G[j], P[j], V[j])
+            base, (F, G, P) = tuple(v[0] for v in V), (v[1:] for v in V)
+        else:
+            F, G, P, V = yield X
+            for j, k in enumerate(keys):
+                self.keep(X[j], k, F[j], G[j], P[j], V[j])
         f0, g0, p0 = base
         h = h[:, None]
-        return ((np.array(F) - f0)[:, None] / h).T, ((G - g0) / h).T, ((P - p0) / h).T
+        return ((np.asarray(F) - f0)[:, None] / h).T, ((G - g0) / h).T, ((P - p0) / h).T
 
     def keep(self, x: np.ndarray, key: bytes, f: float, g, p, v: float) -> None:
         """Keep design ``x``'s evaluation (``v``: its total violation), and the best."""
@@ -168,7 +169,8 @@ def _slsqp():
 
 
 def _run(p: Point, u0, fd_step, max_iterations, patience, path) -> Request:
-    """One SLSQP run from ``u0`` (unit box), as a generator of requests (``Point.ask``)."""
+    """One SLSQP run from ``u0`` (unit box), as a generator of requests (``Point.ask_one``
+    for a point, ``Point.differences`` for a Jacobian)."""
     slsqp = _slsqp()
     n = len(u0)
     f0, g0, peaks0 = yield from p.ask_one(u0)
@@ -224,16 +226,15 @@ def _run(p: Point, u0, fd_step, max_iterations, patience, path) -> Request:
 
 
 class _Solver:
-    """SLSQP's state and work arrays for nz variables in [0, 1] and m inequalities
+    """SLSQP's state and work arrays for n variables in [0, 1] and m inequalities
     c(z) >= 0 (as SciPy's ``minimize`` sets them up, with ftol 1e-12)."""
 
-    def __init__(self, nz: int, m: int, max_iterations: int) -> None:
+    def __init__(self, n: int, m: int, max_iterations: int) -> None:
         acc = 1e-12
         self.state = dict.fromkeys(("alpha", "f0", "gs", "h1", "h2", "h3", "h4", "t", "t0"), 0.0)
-        self.state.update(acc=acc, tol=10.0 * acc, itermax=int(max_iterations), m=m, n=nz)
+        self.state.update(acc=acc, tol=10.0 * acc, itermax=int(max_iterations), m=m, n=n)
         self.state.update(dict.fromkeys(("exact", "inconsistent", "reset", "iter", "line"), 0))
         self.state.update(meq=0, mode=0)
-        n = nz
         size = n * (n + 1) // 2 + 3 * m * n + 9 * m + 8 * n * n + 35 * n + 28  # SciPy's, meq 0
         if m == 0:
             size += 2 * n * (n + 1)
