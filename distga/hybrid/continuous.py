@@ -15,74 +15,33 @@ the logged ones reproduces the search exactly.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Generator
+from collections.abc import Callable
 
 import numpy as np
 
 from .elites import beats, violation
 
-# a run's request: the designs it needs analysed; it is sent back their (F, G, P, V)
-Request = Generator[np.ndarray, tuple, object]
 
+class _Start:
+    """One SLSQP run, driven a request at a time: ``X`` holds the designs it needs
+    analysed next (None once it has ended) and ``receive`` takes their evaluation and
+    runs the solver on to its next request. Keeps every evaluation it has seen (a design
+    seen before is not asked for again) and the best design among them."""
 
-class Point:
-    """The evaluations of one local run, in the unit box, with the best design seen."""
-
-    def __init__(self, lower, upper) -> None:
-        self.lower, self.width = lower, upper - lower
+    def __init__(self, u0, lower, width, fd_step, max_iterations, patience, path) -> None:
+        self.lower, self.width, self.u0, self.n = lower, width, u0, len(u0)
+        self.fd_step, self.max_iterations = fd_step, max_iterations
+        self.patience, self.path = patience, path
         self.seen: dict[bytes, tuple[float, np.ndarray, np.ndarray]] = {}
         self.best: tuple[np.ndarray, float, np.ndarray] | None = None
         self.best_violation = 0.0
         self.improved = 0  # the iterations since the best design last improved
+        self.slsqp = _slsqp()
+        self.X = self.designs(u0[None])
+        self.keys, self.kind = [self.X[0].tobytes()], "start"
 
     def designs(self, U: np.ndarray) -> np.ndarray:
         return self.lower + self.width * np.minimum(np.maximum(U, 0.0), 1.0)  # np.clip's
-
-    def ask_one(self, u: np.ndarray) -> Request:
-        """(f, g, peaks) at the point ``u``; a request if it is not seen yet."""
-        x = self.designs(u)
-        k = x.tobytes()
-        r = self.seen.get(k)
-        if r is None:
-            F, G, P, V = yield x[None]
-            self.keep(x, k, F[0], G[0], P[0], V[0])
-            r = self.seen[k]
-        return r
-
-    def ask(self, U: np.ndarray) -> Request:
-        """Objective, constraints and peaks at the rows of ``U`` (2-D); the rows not seen
-        yet are yielded as one request."""
-        X = self.designs(U)
-        keys = [x.tobytes() for x in X]
-        first: dict[bytes, int] = {}  # the first row of each design not seen yet
-        for i, k in enumerate(keys):
-            if k not in self.seen:
-                first.setdefault(k, i)
-        if first:
-            todo = list(first.values())
-            F, G, P, V = yield X[todo]
-            for j, i in enumerate(todo):
-                self.keep(X[i], keys[i], F[j], G[j], P[j], V[j])
-        rows = [self.seen[k] for k in keys]
-        return tuple(np.array(c) for c in zip(*rows))
-
-    def differences(self, u: np.ndarray, x0: np.ndarray, h: np.ndarray) -> Request:
-        """Forward-difference Jacobians of (f, g, peaks) at ``u`` (design ``x0``), steps
-        ``h``: a request for the n designs u + h_i e_i, as ``ask`` would make it."""
-        U = u + np.diag(h)
-        X = self.designs(U)
-        keys = [x.tobytes() for x in X]
-        base, seen = self.seen.get(x0.tobytes()), self.seen
-        if base is None or len(set(keys)) < len(keys) or any(k in seen for k in keys):
-            V = yield from self.ask(np.vstack([u, U]))  # the general case, rare
-            base, (F, G, P) = tuple(v[0] for v in V), (v[1:] for v in V)
-        else:
-            F, G, P, V = yield X
-            for j, k in enumerate(keys):
-                self.keep(X[j], k, F[j], G[j], P[j], V[j])
-        f0, g0, p0 = base
-        h = h[:, None]
-        return ((np.asarray(F) - f0)[:, None] / h).T, ((G - g0) / h).T, ((P - p0) / h).T
 
     def keep(self, x: np.ndarray, key: bytes, f: float, g, p, v: float) -> None:
         """Keep design ``x``'s evaluation (``v``: its total violation), and the best."""
@@ -91,6 +50,115 @@ class Point:
             self.best = (x.copy(), f, g.copy())
             self.best_violation = v
             self.improved = 0
+
+    def receive(self, f: list, G: np.ndarray, P: np.ndarray, v: list, at: int) -> None:
+        """The evaluation of ``X``: rows ``at``.. of a round's (f, G, P, violations)."""
+        X, keys, kind = self.X, self.keys, self.kind
+        for j, key in enumerate(keys):
+            self.keep(X[j], key, f[at + j], G[at + j], P[at + j], v[at + j])
+        if kind == "start":
+            self._begin(*self.seen[keys[0]])
+            if self._ask_jacobian():
+                return
+        elif kind == "point":
+            self.fx = self._values(*self.seen[keys[0]])
+        elif kind == "jacobian":
+            k = slice(at, at + len(keys))
+            self._jacobian(np.asarray(f[k]), G[k], P[k], self.seen[self.base])
+        else:  # a Jacobian some of whose designs were seen before
+            self._jacobian_seen()
+        self._solve()
+
+    def _begin(self, f0, g0, p0) -> None:
+        """The solver at the start's design (the epigraph form where it applies)."""
+        n = self.n
+        self.epigraph = is_minimax(f0, p0)
+        self.top = top = len(p0) if self.epigraph else 0  # rows t - peak_j >= 0, then -g >= 0
+        self.m = m = top + len(g0)  # SLSQP's arrays keep a row where m is 0
+        self.s = s = _Solver(n + self.epigraph, m, self.max_iterations)
+        if self.epigraph:  # z = (u, t): t unbounded
+            s.xu[n] = s.xl[n] = np.nan
+            s.x[:n], s.x[n] = self.u0, f0
+            s.grad[n] = 1.0
+        else:
+            s.x[:] = self.u0
+        self.d_peaks, self.d_g = s.d[:top], s.d[top:m]
+        self.fx = self._values(f0, g0, p0)
+
+    def _values(self, f, g, p) -> float:
+        """Fill SLSQP's constraints c >= 0 at its point; its objective there."""
+        np.negative(g, out=self.d_g)
+        if self.epigraph:
+            t = self.s.x[self.n]
+            np.subtract(t, p, out=self.d_peaks)
+            return float(t)
+        return f
+
+    def _solve(self) -> None:
+        """Run the solver on until it needs designs not seen yet, or ends."""
+        s, n, slsqp = self.s, self.n, self.slsqp
+        while True:
+            slsqp(s.state, self.fx, s.grad, s.C, s.d, s.x, s.mult, s.xl, s.xu, s.buffer, s.indices)
+            mode = s.state["mode"]
+            if mode == 1:  # its objective and constraints at s.x
+                x = self.designs(s.x[:n])
+                key = x.tobytes()
+                r = self.seen.get(key)
+                if r is None:
+                    self.X, self.keys, self.kind = x[None], [key], "point"
+                    return
+                self.fx = self._values(*r)
+            elif mode != -1:  # converged, or out of iterations
+                self.X = None
+                return
+            elif self._ask_jacobian():  # their Jacobians there
+                return
+
+    def _ask_jacobian(self) -> bool:
+        """Ask for the forward-difference designs at the solver's point; False where
+        every one was seen (the Jacobian is in), True where asked or the run ended."""
+        self.improved += 1
+        if self.patience and self.improved > self.patience:
+            self.X = None
+            return True
+        u = np.clip(self.s.x[: self.n], 0.0, 1.0)
+        x0 = self.designs(u)
+        if self.path is not None:
+            self.path.append(x0)
+        self.h = h = np.where(u + self.fd_step <= 1.0, self.fd_step, -self.fd_step)  # inside
+        X = self.designs(u + np.diag(h))
+        keys, seen = [x.tobytes() for x in X], self.seen
+        self.base = x0.tobytes()
+        if self.base in seen and len(set(keys)) == len(keys) and not any(k in seen for k in keys):
+            self.X, self.keys, self.kind = X, keys, "jacobian"
+            return True
+        self.all_keys = [self.base, *keys]  # the general case, rare
+        first: dict[bytes, int] = {}  # the first row of each design not seen yet
+        for i, k in enumerate(self.all_keys):
+            if k not in seen:
+                first.setdefault(k, i)
+        if not first:
+            self._jacobian_seen()
+            return False
+        todo = list(first.values())
+        self.X = np.vstack([x0[None], X])[todo]
+        self.keys, self.kind = [self.all_keys[i] for i in todo], "seen"
+        return True
+
+    def _jacobian_seen(self) -> None:
+        F, G, P = (np.array(c) for c in zip(*(self.seen[k] for k in self.all_keys)))
+        self._jacobian(F[1:], G[1:], P[1:], (F[0], G[0], P[0]))
+
+    def _jacobian(self, F, G, P, base) -> None:
+        """Fill SLSQP's gradient and constraint Jacobian from the difference designs'
+        (F, G, P) and the base design's (f, g, p)."""
+        s, n, top, h = self.s, self.n, self.top, self.h[:, None]
+        f0, g0, p0 = base
+        s.C[top : self.m, :n] = -((G - g0) / h).T
+        if self.epigraph:
+            s.C[:top, :n], s.C[:top, n] = -((P - p0) / h).T, 1.0
+        else:
+            s.grad[:] = (F - f0) / h[:, 0]
 
 
 def is_minimax(objective: float, peaks: np.ndarray | None) -> bool:
@@ -118,44 +186,33 @@ def slsqp_refine(
     better design; all stop once ``spent()`` turns true (checked before each round).
     ``path``, a list, gets the design of every iterate (where a Jacobian is taken)."""
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
-    points = [Point(lower, upper) for _ in starts]
     runs = [
-        _run(
-            p,
+        _Start(
             np.clip((np.asarray(s, float) - lower) / (upper - lower), 0.0, 1.0),
+            lower,
+            upper - lower,
             fd_step,
             max_iterations,
             patience,
             path,
         )
-        for p, s in zip(points, starts)
+        for s in starts
     ]
-    asks = {}
-    for i in range(len(runs)):
-        _advance(runs, asks, i, None)
-    while asks and not spent():
-        order = sorted(asks)
-        e = evaluate(np.vstack([asks[i] for i in order]))
+    live = runs
+    while live and not spent():
+        e = evaluate(np.vstack([r.X for r in live]))
         F = np.asarray(e.objective, np.float64)
         G = np.asarray(e.constraints, np.float64).reshape(len(F), -1)
         peaks = getattr(e, "peaks", None)
         P = F[:, None] if peaks is None else np.asarray(peaks, np.float64).reshape(len(F), -1)
         f, v = F.tolist(), violation(G).tolist()  # ``better``'s order, once a round
         at = 0
-        for i in order:
-            k = len(asks[i])
-            got = (f[at : at + k], G[at : at + k], P[at : at + k], v[at : at + k])
-            _advance(runs, asks, i, got)
+        for r in live:
+            k = len(r.X)
+            r.receive(f, G, P, v, at)
             at += k
-    return [p.best for p in points]
-
-
-def _advance(runs, asks: dict, i: int, got) -> None:
-    """Send run ``i`` its evaluations (None: start it); keep its next request."""
-    try:
-        asks[i] = runs[i].send(got)
-    except StopIteration:
-        asks.pop(i, None)
+        live = [r for r in live if r.X is not None]
+    return [r.best for r in runs]
 
 
 def _slsqp():
@@ -166,63 +223,6 @@ def _slsqp():
     except ImportError as e:  # the C solver of SciPy 1.16 and later
         raise ImportError(f"the continuous refinement needs SciPy >= 1.16 ({e})") from None
     return slsqp
-
-
-def _run(p: Point, u0, fd_step, max_iterations, patience, path) -> Request:
-    """One SLSQP run from ``u0`` (unit box), as a generator of requests (``Point.ask_one``
-    for a point, ``Point.differences`` for a Jacobian)."""
-    slsqp = _slsqp()
-    n = len(u0)
-    f0, g0, peaks0 = yield from p.ask_one(u0)
-    epigraph = is_minimax(f0, peaks0)
-    top = len(peaks0) if epigraph else 0  # rows t - peak_j >= 0 first, then -g >= 0
-    m = top + len(g0)  # SLSQP's arrays keep a row where m is 0
-    s = _Solver(n + epigraph, m, max_iterations)
-    if epigraph:  # z = (u, t): t unbounded
-        s.xu[n] = s.xl[n] = np.nan
-        s.x[:n], s.x[n] = u0, f0
-        s.grad[n] = 1.0
-    else:
-        s.x[:] = u0
-
-    def values(z):
-        f, g, pk = yield from p.ask_one(z[:n])
-        s.d[top:m] = -g
-        if epigraph:
-            s.d[:top] = z[n] - pk
-            return float(z[n])
-        return f
-
-    def jacobians(z):
-        p.improved += 1
-        if patience and p.improved > patience:
-            return False
-        u = np.clip(z[:n], 0.0, 1.0)
-        x0 = p.designs(u)
-        if path is not None:
-            path.append(x0)
-        h = np.where(u + fd_step <= 1.0, fd_step, -fd_step)  # stay inside the box
-        jf, jg, jp = yield from p.differences(u, x0, h)
-        s.C[top:m, :n] = -jg
-        if epigraph:
-            s.C[:top, :n], s.C[:top, n] = -jp, 1.0
-        else:
-            s.grad[:] = jf[0]
-        return True
-
-    fx = yield from values(s.x)
-    if not (yield from jacobians(s.x)):
-        return
-    while True:
-        slsqp(s.state, fx, s.grad, s.C, s.d, s.x, s.mult, s.xl, s.xu, s.buffer, s.indices)
-        mode = s.state["mode"]
-        if mode == 1:
-            fx = yield from values(s.x)
-        elif mode == -1:
-            if not (yield from jacobians(s.x)):
-                return
-        else:
-            return
 
 
 class _Solver:

@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .elites import better, rank
+from .elites import better, order_key
 
 
 def neighbourhood(levels: np.ndarray, n_levels: int, radius: int, pairs: int = 0) -> np.ndarray:
@@ -98,11 +98,9 @@ def grid_search(
         if len(batch):
             e = evaluate(batch)
             f, g = np.asarray(e.objective), np.asarray(e.constraints)
-        still, at = [], 0
-        for c, part in zip(active, parts):
-            sl = slice(at, at + len(part))
-            at += len(part)
-            b = sl.start + int(rank(f[sl], g[sl])[0]) if len(part) else None
+        still = []
+        tops = best_of_parts(f, g, [len(p) for p in parts]) if len(batch) else [None] * len(parts)
+        for c, b in zip(active, tops):
             if b is not None and better(f[b], g[b], cur[c][1], cur[c][2]):
                 if pattern and moves[c] is None:
                     moves[c] = batch[b] - cur[c][0]
@@ -113,6 +111,16 @@ def grid_search(
                 still.append(c)
         active = still
     return cur
+
+
+def best_of_parts(f: np.ndarray, g: np.ndarray, sizes: list[int]) -> list[int | None]:
+    """The row of the best design (``rank``'s order) of each consecutive part of a
+    batch of ``sizes`` rows (None for an empty part), the parts ranked in one sort."""
+    k = order_key(f, g)
+    part = np.repeat(np.arange(len(sizes)), sizes)
+    order = np.lexsort((np.arange(len(f)), k[:, 1], k[:, 0], part))
+    firsts = np.cumsum([0, *sizes[:-1]])
+    return [int(order[at]) if size else None for at, size in zip(firsts.tolist(), sizes)]
 
 
 PATTERN_STEPS = (1, 2, 4, 8)

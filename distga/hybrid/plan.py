@@ -220,7 +220,9 @@ def _regrid_start(grid: Encoding, design: np.ndarray, path: list, evaluate_level
     """Where the grid search starts again: the best of the grid points nearest the SLSQP
     iterates ``path`` and the corners of the refined ``design``'s cell (one batch), with
     its (objective, constraints)."""
-    near = np.vstack([cell_corners(grid, design)] + [nearest_levels(grid, x)[None] for x in path])
+    near = cell_corners(grid, design)
+    if path:
+        near = np.vstack([near, nearest_levels(grid, np.array(path))])
     _, first = np.unique(near, axis=0, return_index=True)
     near = near[np.sort(first)]
     e = evaluate_levels(near)
