@@ -131,12 +131,21 @@ class Run:
         # one generation row is one step of every island, so island 0 holds the run's time
         return float(self.pops[0]["wall_time"].sum())
 
+    @property
+    def profile_peaks(self) -> tuple[float, ...]:
+        """The best design's peak of each road profile (a suspension run's logged peaks
+        are each profile's local maxima, largest first, where ``problem.peaks = "local"``)."""
+        p = np.asarray(self.best["peaks"], float)
+        if self.job.values["problem"].get("peaks") == "local":
+            p = p.reshape(len(LAMBDAS), -1)[:, 0]
+        return tuple(float(v) for v in p)
+
     def summary(self) -> dict:
         b = self.best
         return {
             "label": self.label,
             "design": dict(zip(self.names, (float(v) for v in b["design"]))),
-            "peaks": tuple(float(v) for v in b["peaks"]),
+            "peaks": self.profile_peaks,
             "f": float(b["objective"]),
             "feasible": bool(b["feasible"]),
             "generations": self.generations,

@@ -28,10 +28,11 @@ def main() -> None:
             skip(run, f"a {run.variant} problem, not the suspension: no response to draw")
             continue
         x = SuspensionProblem(run.variant).full_designs(np.asarray(run.best["design"])[None])[0]
-        k = int(np.argmax(run.best["peaks"]))
+        peaks = run.profile_peaks
+        k = int(np.argmax(peaks))
         n_steps = steps_of(prob["t_end"], prob["dt"])
         t, _, acc, _ = reference_response(x, LAMBDAS[k], prob["dt"], n_steps)
-        peak = float(run.best["peaks"][k])
+        peak = peaks[k]
         ax.plot(
             t, acc, lw=1, label=f"{run.label} ({run.variant}, profile {k + 1}, peak {peak:.4g})"
         )

@@ -4,8 +4,9 @@ A process that finds no cached kernels compiles them (some 20 s on an idle core,
 on a busy node) before its first generation. Run once after an install, or once a node
 (type) with a node-local ``NUMBA_CACHE_DIR``, every later run loads them in about a second.
 The kernels depend on the types a job uses, not on its values: the default jobs (the
-paper's, with tournament selection, and the analytic problem) cover every job file the
-package ships; a job file of another kind can be named.
+paper's, with tournament selection, with local peaks as the hybrid jobs have them, and the
+analytic problem) cover every job file the package ships; a job file of another kind can
+be named.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from .config import Job, load_job, validate
 DEFAULT_JOBS = {
     "paper (rank selection)": {},
     "tournament selection": {"ga": {"selection": "tournament"}},
+    "local peaks": {"problem": {"peaks": "local"}},
     "analytic problem": {"problem": {"kind": "analytic"}},
 }
 

@@ -15,7 +15,7 @@ from .ga import SELECTIONS
 from .islands.migration import EMIGRANTS, REPLACEMENTS, TOPOLOGIES
 from .problems import PROBLEMS
 from .problems.analytic import MAX_VARIABLES, MAX_WORK
-from .problems.suspension import MAX_REPEAT, VARIANTS
+from .problems.suspension import MAX_REPEAT, PEAKS, VARIANTS
 from .registry import Registry
 
 
@@ -83,6 +83,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
             int, 0, f"an integer in 0..{MAX_WORK} (analytic problem cost)", _between(0, MAX_WORK)
         ),
         "bounds": Key(dict, {}, "a table {variable = [lower, upper]}"),
+        "peaks": Key(str, "profiles", "profiles or local", PEAKS),
         # a user's problem: its class by import path and its keyword arguments
         "class": Key(str, None, 'an import path "module.path:ClassName"'),
         "params": Key(dict, {}, "a table of the class's keyword arguments"),

@@ -571,3 +571,20 @@ def test_the_table_scripts_need_no_matplotlib(made, tmp_path):
         p = without_matplotlib(name, active, "--out", tmp_path / name, cwd=REPO)
         assert p.returncode == 0, p.stderr
         assert "| --- |" in next((tmp_path / name).glob("*.md")).read_text()
+
+
+@pytest.mark.slow
+def test_tables_and_response_read_the_profile_peaks_of_a_local_peaks_run(tmp_path):
+    plain = _run(tmp_path / "plain.h5", *TINY, "--seed", "3")
+    local = _run(tmp_path / "local.h5", *TINY, "--seed", "3", "--set", 'problem.peaks="local"')
+    a, b = log(plain)["best"], log(local)["best"]
+    assert len(a["peaks"]) == 2 and len(b["peaks"]) == 6  # the same GA, more peaks logged
+    assert np.array_equal(b["peaks"].reshape(2, 3)[:, 0], a["peaks"])
+    script("tables", local, "--out", tmp_path / "t")
+    rows = table(tmp_path / "t" / "tables.csv")
+    q = {r["quantity"]: r["value"] for r in rows if r["column"] == "local"}
+    assert [float(v) for k, v in q.items() if k.startswith("peak profile")] == list(a["peaks"])
+    script("response", local, "--out", tmp_path / "r")
+    (r,) = table(tmp_path / "r" / "response.csv")
+    k = int(np.argmax(a["peaks"]))
+    assert int(r["profile"]) == k + 1 and float(r["peak"]) == a["peaks"][k]

@@ -6,6 +6,7 @@ from paper import TABLE2, TABLE3, designs
 from scipy.integrate import solve_ivp
 
 from distga.model import analyse_batch, params, reference_peaks, reference_response, system_matrix
+from distga.model.kernels import analyse_batch_local_on, analyse_batch_on
 from distga.problems import SuspensionProblem
 
 WL = np.array(params.LAMBDAS)
@@ -219,6 +220,59 @@ def test_committed_block_module_is_what_the_generator_writes():
     from distga.model import _codegen
 
     assert _codegen.target().read_text() == _codegen.source()
+
+
+def _local_maxima(acc, k=3):
+    """The ``k`` largest local maxima of |acc| over the samples after t = 0 (the
+    kernel's rule: higher than the sample before, not lower than the one after; the
+    last sample counts where it rose to it), largest first, 0 where fewer."""
+    v = np.concatenate([[0.0], np.abs(acc[1:]), [0.0]])
+    top = sorted((v[t] for t in range(1, len(v) - 1) if v[t - 1] < v[t] >= v[t + 1]), reverse=True)
+    return np.array((top + [0.0] * k)[:k])
+
+
+@pytest.mark.parametrize("variant", ["active", "passive"])
+def test_local_peaks_are_the_largest_local_maxima_of_the_seat_acceleration(variant):
+    rng = np.random.default_rng(17)
+    p, full = _random_designs(rng, 13, variant)  # a wide block and a narrow tail
+    chans, tops, ok = analyse_batch_local_on(full, *p._roads, p.dt)
+    plain, ok_plain = analyse_batch_on(full, *p._roads, p.dt)
+    assert np.array_equal(chans, plain) and np.array_equal(ok, ok_plain)
+    assert np.array_equal(tops[:, :, 0], chans[:, :, 0])  # the largest is the maximum
+    assert (tops[:, :, 0] > tops[:, :, 1]).any() and (tops[:, :, 1] >= tops[:, :, 2]).all()
+    for i in (0, 8, 12):
+        for j, wl in enumerate(WL):
+            _, _, acc, _ = reference_response(full[i], wl, p.dt, p.n_steps)
+            np.testing.assert_allclose(tops[i, j], _local_maxima(acc), rtol=1e-9, atol=0)
+    for n in (1, 5, 9):  # a design's local maxima do not depend on its block
+        _, alone, _ = analyse_batch_local_on(full[-n:], *p._roads, p.dt)
+        assert np.array_equal(alone, tops[-n:])
+
+
+def test_the_local_peaks_problem_keeps_the_objective_and_constraints():
+    rng = np.random.default_rng(2)
+    plain = SuspensionProblem("passive")
+    local = SuspensionProblem("passive", peaks="local")
+    X = plain.lower + (plain.upper - plain.lower) * rng.random((11, 6))
+    X[3, 0] = 1e9  # diverges
+    a, b = plain.evaluate(X), local.evaluate(X)
+    assert plain.n_peaks == 2 and local.n_peaks == 6 and b.peaks.shape == (11, 6)
+    for k in ("objective", "constraints", "diverged"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    assert np.array_equal(b.peaks[:, [0, 3]], a.peaks)  # each profile's largest first
+    ok = ~b.diverged
+    assert np.array_equal(b.peaks[ok].max(axis=1), b.objective[ok]) and np.isinf(b.peaks[3]).all()
+    parts = [local.evaluate_part(X, k) for k in range(local.n_parts)]
+    assert parts[0].shape == (11, 10)
+    got = local.combine(parts)
+    for k in ("objective", "constraints", "peaks", "diverged"):
+        assert np.array_equal(getattr(got, k), getattr(b, k)), k
+    from distga.problems import make_problem
+
+    back = make_problem(local.describe())
+    assert back.n_peaks == 6 and "peaks" not in plain.describe()
+    with pytest.raises(ValueError, match="peaks must be one of profiles, local"):
+        SuspensionProblem(peaks="all")
 
 
 @pytest.mark.parametrize("variant", ["active", "passive"])

@@ -1,7 +1,8 @@
 """The half-car model of the seed paper: parameters and numba kernels (SI units).
 
 Imports only numpy and numba. See ``kernels`` for the response channels and the
-two integrators, ``params`` for the constants.
+fast integrator, ``reference`` for the plain one it is tested against, ``params`` for
+the constants.
 """
 
 from . import params
@@ -11,12 +12,11 @@ from .kernels import (
     analyse_batch,
     analyse_batch_on,
     assemble_mck,
-    reference_peaks,
-    reference_response,
     road,
     road_table,
     system_matrix,
 )
+from .reference import reference_peaks, reference_response
 
 __all__ = [
     "DIVERGENCE_LIMIT",

@@ -19,7 +19,10 @@ ROW_G1 = 120
 ROW_X = 140
 ROW_Y = 142
 ROW_PEAK = 152
-ROWS = 158
+ROW_LOCAL = 158
+LOCAL_PEAKS = 3
+ROW_LAST = 161
+ROWS = 163
 REST_LIMIT = 1e-150
 
 
@@ -294,6 +297,338 @@ def run_block_narrow(w, g2, r0, rh, qs, n_forced, n_steps):
                 v5 = abs(n1 - (_B + _D) * n4 - n3)
                 m5 = w[628 + k]
                 w[628 + k] = m5 if m5 >= v5 else v5
+            if (n & 31) == 31:
+                # At rest: a state this small cannot raise any maximum again, so
+                # the rest of the horizon changes nothing (and would crawl
+                # through subnormal numbers). A diverging design never gets here.
+                big = 0.0
+                for k in range(4):
+                    for r in range(ROW_Y, ROW_Y + 10):
+                        v = abs(w[r * 4 + k])
+                        big = big if big >= v else v
+                if big < REST_LIMIT:
+                    break
+
+
+@njit(cache=True)
+def run_block_local(w, g2, r0, rh, qs, n_forced, n_steps):
+    """Integrate 8 designs over ``n_steps`` RK4 steps.
+
+    ``w`` is the flat work array (ROWS * 8,), row ``r`` lane ``k`` at
+    ``r * 8 + k``: the step matrix ``P`` (rows ROW_P + 10 i + j), the input
+    matrices ``G0``, ``G1`` (ROW_G0/ROW_G1 + 2 i + c), the seat spring and
+    damper (ROW_X, ROW_X + 1), the state (ROW_Y + i; zeroed here, final on exit)
+    and the six channel maxima (ROW_PEAK + c), the largest local maxima of channel 0 (ROW_LOCAL + j) and its last two samples (ROW_LAST, ROW_LAST + 1). ``g2`` = dt/(6 mt);
+    ``r0`` (N+1, 2), ``rh`` (N, 2) tyre forces [N]; ``qs`` (N+1, 2) road heights
+    [m]; inputs are zero from step ``n_forced`` on. One flat array with
+    constant offsets lets LLVM prove the lanes independent and vectorise.
+    """
+    for k in range(8):
+        for r in range(ROW_Y, ROWS):
+            w[r * 8 + k] = 0.0
+    for n in range(n_steps):
+        qa = qs[n + 1, 0]
+        qb = qs[n + 1, 1]
+        if n < n_forced:
+            ra0 = r0[n, 0]
+            rb0 = r0[n, 1]
+            rah = rh[n, 0]
+            rbh = rh[n, 1]
+            ra1 = g2 * r0[n + 1, 0]
+            rb1 = g2 * r0[n + 1, 1]
+            for k in range(8):
+                y0 = w[1136 + k]
+                y1 = w[1144 + k]
+                y2 = w[1152 + k]
+                y3 = w[1160 + k]
+                y4 = w[1168 + k]
+                y5 = w[1176 + k]
+                y6 = w[1184 + k]
+                y7 = w[1192 + k]
+                y8 = w[1200 + k]
+                y9 = w[1208 + k]
+                n0 = (w[0 + k] * y0 + w[8 + k] * y1 + w[16 + k] * y2 + w[24 + k] * y3 + w[32 + k] * y4 + w[40 + k] * y5 + w[48 + k] * y6 + w[56 + k] * y7 + w[64 + k] * y8 + w[72 + k] * y9) + ((w[800 + k] * ra0 + w[808 + k] * rb0) + (w[960 + k] * rah + w[968 + k] * rbh))
+                n1 = (w[80 + k] * y0 + w[88 + k] * y1 + w[96 + k] * y2 + w[104 + k] * y3 + w[112 + k] * y4 + w[120 + k] * y5 + w[128 + k] * y6 + w[136 + k] * y7 + w[144 + k] * y8 + w[152 + k] * y9) + ((w[816 + k] * ra0 + w[824 + k] * rb0) + (w[976 + k] * rah + w[984 + k] * rbh))
+                n2 = (w[160 + k] * y0 + w[168 + k] * y1 + w[176 + k] * y2 + w[184 + k] * y3 + w[192 + k] * y4 + w[200 + k] * y5 + w[208 + k] * y6 + w[216 + k] * y7 + w[224 + k] * y8 + w[232 + k] * y9) + ((w[832 + k] * ra0 + w[840 + k] * rb0) + (w[992 + k] * rah + w[1000 + k] * rbh))
+                n3 = (w[240 + k] * y0 + w[248 + k] * y1 + w[256 + k] * y2 + w[264 + k] * y3 + w[272 + k] * y4 + w[280 + k] * y5 + w[288 + k] * y6 + w[296 + k] * y7 + w[304 + k] * y8 + w[312 + k] * y9) + ((w[848 + k] * ra0 + w[856 + k] * rb0) + (w[1008 + k] * rah + w[1016 + k] * rbh))
+                n4 = (w[320 + k] * y0 + w[328 + k] * y1 + w[336 + k] * y2 + w[344 + k] * y3 + w[352 + k] * y4 + w[360 + k] * y5 + w[368 + k] * y6 + w[376 + k] * y7 + w[384 + k] * y8 + w[392 + k] * y9) + ((w[864 + k] * ra0 + w[872 + k] * rb0) + (w[1024 + k] * rah + w[1032 + k] * rbh))
+                n5 = (w[400 + k] * y0 + w[408 + k] * y1 + w[416 + k] * y2 + w[424 + k] * y3 + w[432 + k] * y4 + w[440 + k] * y5 + w[448 + k] * y6 + w[456 + k] * y7 + w[464 + k] * y8 + w[472 + k] * y9) + ((w[880 + k] * ra0 + w[888 + k] * rb0) + (w[1040 + k] * rah + w[1048 + k] * rbh))
+                n6 = (w[480 + k] * y0 + w[488 + k] * y1 + w[496 + k] * y2 + w[504 + k] * y3 + w[512 + k] * y4 + w[520 + k] * y5 + w[528 + k] * y6 + w[536 + k] * y7 + w[544 + k] * y8 + w[552 + k] * y9) + ((w[896 + k] * ra0 + w[904 + k] * rb0) + (w[1056 + k] * rah + w[1064 + k] * rbh))
+                n7 = (w[560 + k] * y0 + w[568 + k] * y1 + w[576 + k] * y2 + w[584 + k] * y3 + w[592 + k] * y4 + w[600 + k] * y5 + w[608 + k] * y6 + w[616 + k] * y7 + w[624 + k] * y8 + w[632 + k] * y9) + ((w[912 + k] * ra0 + w[920 + k] * rb0) + (w[1072 + k] * rah + w[1080 + k] * rbh)) + ra1
+                n8 = (w[640 + k] * y0 + w[648 + k] * y1 + w[656 + k] * y2 + w[664 + k] * y3 + w[672 + k] * y4 + w[680 + k] * y5 + w[688 + k] * y6 + w[696 + k] * y7 + w[704 + k] * y8 + w[712 + k] * y9) + ((w[928 + k] * ra0 + w[936 + k] * rb0) + (w[1088 + k] * rah + w[1096 + k] * rbh)) + rb1
+                n9 = (w[720 + k] * y0 + w[728 + k] * y1 + w[736 + k] * y2 + w[744 + k] * y3 + w[752 + k] * y4 + w[760 + k] * y5 + w[768 + k] * y6 + w[776 + k] * y7 + w[784 + k] * y8 + w[792 + k] * y9) + ((w[944 + k] * ra0 + w[952 + k] * rb0) + (w[1104 + k] * rah + w[1112 + k] * rbh))
+                w[1136 + k] = n0
+                w[1144 + k] = n1
+                w[1152 + k] = n2
+                w[1160 + k] = n3
+                w[1168 + k] = n4
+                w[1176 + k] = n5
+                w[1184 + k] = n6
+                w[1192 + k] = n7
+                w[1200 + k] = n8
+                w[1208 + k] = n9
+                seat = n0 - n1 + _B * n4
+                seat_rate = n5 - n6 + _B * n9
+                v0 = abs((w[1120 + k] * seat + w[1128 + k] * seat_rate) / _M1)
+                m0 = w[1216 + k]
+                w[1216 + k] = m0 if m0 >= v0 else v0
+                v1 = abs(n3 - qb)
+                m1 = w[1224 + k]
+                w[1224 + k] = m1 if m1 >= v1 else v1
+                v2 = abs(n2 - qa)
+                m2 = w[1232 + k]
+                w[1232 + k] = m2 if m2 >= v2 else v2
+                v3 = abs(seat)
+                m3 = w[1240 + k]
+                w[1240 + k] = m3 if m3 >= v3 else v3
+                v4 = abs(n1 + _A * n4 - n2)
+                m4 = w[1248 + k]
+                w[1248 + k] = m4 if m4 >= v4 else v4
+                v5 = abs(n1 - (_B + _D) * n4 - n3)
+                m5 = w[1256 + k]
+                w[1256 + k] = m5 if m5 >= v5 else v5
+                p1 = w[1288 + k]
+                c = (p1 if p1 >= v0 else 0.0) if p1 > w[1296 + k] else 0.0
+                t0 = w[1264 + k]
+                w[1264 + k] = t0 if t0 >= c else c
+                c = c if t0 >= c else t0
+                t1 = w[1272 + k]
+                w[1272 + k] = t1 if t1 >= c else c
+                c = c if t1 >= c else t1
+                t2 = w[1280 + k]
+                w[1280 + k] = t2 if t2 >= c else c
+                w[1296 + k] = p1
+                w[1288 + k] = v0
+        else:
+            for k in range(8):
+                y0 = w[1136 + k]
+                y1 = w[1144 + k]
+                y2 = w[1152 + k]
+                y3 = w[1160 + k]
+                y4 = w[1168 + k]
+                y5 = w[1176 + k]
+                y6 = w[1184 + k]
+                y7 = w[1192 + k]
+                y8 = w[1200 + k]
+                y9 = w[1208 + k]
+                n0 = (w[0 + k] * y0 + w[8 + k] * y1 + w[16 + k] * y2 + w[24 + k] * y3 + w[32 + k] * y4 + w[40 + k] * y5 + w[48 + k] * y6 + w[56 + k] * y7 + w[64 + k] * y8 + w[72 + k] * y9)
+                n1 = (w[80 + k] * y0 + w[88 + k] * y1 + w[96 + k] * y2 + w[104 + k] * y3 + w[112 + k] * y4 + w[120 + k] * y5 + w[128 + k] * y6 + w[136 + k] * y7 + w[144 + k] * y8 + w[152 + k] * y9)
+                n2 = (w[160 + k] * y0 + w[168 + k] * y1 + w[176 + k] * y2 + w[184 + k] * y3 + w[192 + k] * y4 + w[200 + k] * y5 + w[208 + k] * y6 + w[216 + k] * y7 + w[224 + k] * y8 + w[232 + k] * y9)
+                n3 = (w[240 + k] * y0 + w[248 + k] * y1 + w[256 + k] * y2 + w[264 + k] * y3 + w[272 + k] * y4 + w[280 + k] * y5 + w[288 + k] * y6 + w[296 + k] * y7 + w[304 + k] * y8 + w[312 + k] * y9)
+                n4 = (w[320 + k] * y0 + w[328 + k] * y1 + w[336 + k] * y2 + w[344 + k] * y3 + w[352 + k] * y4 + w[360 + k] * y5 + w[368 + k] * y6 + w[376 + k] * y7 + w[384 + k] * y8 + w[392 + k] * y9)
+                n5 = (w[400 + k] * y0 + w[408 + k] * y1 + w[416 + k] * y2 + w[424 + k] * y3 + w[432 + k] * y4 + w[440 + k] * y5 + w[448 + k] * y6 + w[456 + k] * y7 + w[464 + k] * y8 + w[472 + k] * y9)
+                n6 = (w[480 + k] * y0 + w[488 + k] * y1 + w[496 + k] * y2 + w[504 + k] * y3 + w[512 + k] * y4 + w[520 + k] * y5 + w[528 + k] * y6 + w[536 + k] * y7 + w[544 + k] * y8 + w[552 + k] * y9)
+                n7 = (w[560 + k] * y0 + w[568 + k] * y1 + w[576 + k] * y2 + w[584 + k] * y3 + w[592 + k] * y4 + w[600 + k] * y5 + w[608 + k] * y6 + w[616 + k] * y7 + w[624 + k] * y8 + w[632 + k] * y9)
+                n8 = (w[640 + k] * y0 + w[648 + k] * y1 + w[656 + k] * y2 + w[664 + k] * y3 + w[672 + k] * y4 + w[680 + k] * y5 + w[688 + k] * y6 + w[696 + k] * y7 + w[704 + k] * y8 + w[712 + k] * y9)
+                n9 = (w[720 + k] * y0 + w[728 + k] * y1 + w[736 + k] * y2 + w[744 + k] * y3 + w[752 + k] * y4 + w[760 + k] * y5 + w[768 + k] * y6 + w[776 + k] * y7 + w[784 + k] * y8 + w[792 + k] * y9)
+                w[1136 + k] = n0
+                w[1144 + k] = n1
+                w[1152 + k] = n2
+                w[1160 + k] = n3
+                w[1168 + k] = n4
+                w[1176 + k] = n5
+                w[1184 + k] = n6
+                w[1192 + k] = n7
+                w[1200 + k] = n8
+                w[1208 + k] = n9
+                seat = n0 - n1 + _B * n4
+                seat_rate = n5 - n6 + _B * n9
+                v0 = abs((w[1120 + k] * seat + w[1128 + k] * seat_rate) / _M1)
+                m0 = w[1216 + k]
+                w[1216 + k] = m0 if m0 >= v0 else v0
+                v1 = abs(n3 - qb)
+                m1 = w[1224 + k]
+                w[1224 + k] = m1 if m1 >= v1 else v1
+                v2 = abs(n2 - qa)
+                m2 = w[1232 + k]
+                w[1232 + k] = m2 if m2 >= v2 else v2
+                v3 = abs(seat)
+                m3 = w[1240 + k]
+                w[1240 + k] = m3 if m3 >= v3 else v3
+                v4 = abs(n1 + _A * n4 - n2)
+                m4 = w[1248 + k]
+                w[1248 + k] = m4 if m4 >= v4 else v4
+                v5 = abs(n1 - (_B + _D) * n4 - n3)
+                m5 = w[1256 + k]
+                w[1256 + k] = m5 if m5 >= v5 else v5
+                p1 = w[1288 + k]
+                c = (p1 if p1 >= v0 else 0.0) if p1 > w[1296 + k] else 0.0
+                t0 = w[1264 + k]
+                w[1264 + k] = t0 if t0 >= c else c
+                c = c if t0 >= c else t0
+                t1 = w[1272 + k]
+                w[1272 + k] = t1 if t1 >= c else c
+                c = c if t1 >= c else t1
+                t2 = w[1280 + k]
+                w[1280 + k] = t2 if t2 >= c else c
+                w[1296 + k] = p1
+                w[1288 + k] = v0
+            if (n & 31) == 31:
+                # At rest: a state this small cannot raise any maximum again, so
+                # the rest of the horizon changes nothing (and would crawl
+                # through subnormal numbers). A diverging design never gets here.
+                big = 0.0
+                for k in range(8):
+                    for r in range(ROW_Y, ROW_Y + 10):
+                        v = abs(w[r * 8 + k])
+                        big = big if big >= v else v
+                if big < REST_LIMIT:
+                    break
+
+
+@njit(cache=True)
+def run_block_narrow_local(w, g2, r0, rh, qs, n_forced, n_steps):
+    """Integrate 4 designs over ``n_steps`` RK4 steps.
+
+    ``w`` is the flat work array (ROWS * 4,), row ``r`` lane ``k`` at
+    ``r * 4 + k``: the step matrix ``P`` (rows ROW_P + 10 i + j), the input
+    matrices ``G0``, ``G1`` (ROW_G0/ROW_G1 + 2 i + c), the seat spring and
+    damper (ROW_X, ROW_X + 1), the state (ROW_Y + i; zeroed here, final on exit)
+    and the six channel maxima (ROW_PEAK + c), the largest local maxima of channel 0 (ROW_LOCAL + j) and its last two samples (ROW_LAST, ROW_LAST + 1). ``g2`` = dt/(6 mt);
+    ``r0`` (N+1, 2), ``rh`` (N, 2) tyre forces [N]; ``qs`` (N+1, 2) road heights
+    [m]; inputs are zero from step ``n_forced`` on. One flat array with
+    constant offsets lets LLVM prove the lanes independent and vectorise.
+    """
+    for k in range(4):
+        for r in range(ROW_Y, ROWS):
+            w[r * 4 + k] = 0.0
+    for n in range(n_steps):
+        qa = qs[n + 1, 0]
+        qb = qs[n + 1, 1]
+        if n < n_forced:
+            ra0 = r0[n, 0]
+            rb0 = r0[n, 1]
+            rah = rh[n, 0]
+            rbh = rh[n, 1]
+            ra1 = g2 * r0[n + 1, 0]
+            rb1 = g2 * r0[n + 1, 1]
+            for k in range(4):
+                y0 = w[568 + k]
+                y1 = w[572 + k]
+                y2 = w[576 + k]
+                y3 = w[580 + k]
+                y4 = w[584 + k]
+                y5 = w[588 + k]
+                y6 = w[592 + k]
+                y7 = w[596 + k]
+                y8 = w[600 + k]
+                y9 = w[604 + k]
+                n0 = (w[0 + k] * y0 + w[4 + k] * y1 + w[8 + k] * y2 + w[12 + k] * y3 + w[16 + k] * y4 + w[20 + k] * y5 + w[24 + k] * y6 + w[28 + k] * y7 + w[32 + k] * y8 + w[36 + k] * y9) + ((w[400 + k] * ra0 + w[404 + k] * rb0) + (w[480 + k] * rah + w[484 + k] * rbh))
+                n1 = (w[40 + k] * y0 + w[44 + k] * y1 + w[48 + k] * y2 + w[52 + k] * y3 + w[56 + k] * y4 + w[60 + k] * y5 + w[64 + k] * y6 + w[68 + k] * y7 + w[72 + k] * y8 + w[76 + k] * y9) + ((w[408 + k] * ra0 + w[412 + k] * rb0) + (w[488 + k] * rah + w[492 + k] * rbh))
+                n2 = (w[80 + k] * y0 + w[84 + k] * y1 + w[88 + k] * y2 + w[92 + k] * y3 + w[96 + k] * y4 + w[100 + k] * y5 + w[104 + k] * y6 + w[108 + k] * y7 + w[112 + k] * y8 + w[116 + k] * y9) + ((w[416 + k] * ra0 + w[420 + k] * rb0) + (w[496 + k] * rah + w[500 + k] * rbh))
+                n3 = (w[120 + k] * y0 + w[124 + k] * y1 + w[128 + k] * y2 + w[132 + k] * y3 + w[136 + k] * y4 + w[140 + k] * y5 + w[144 + k] * y6 + w[148 + k] * y7 + w[152 + k] * y8 + w[156 + k] * y9) + ((w[424 + k] * ra0 + w[428 + k] * rb0) + (w[504 + k] * rah + w[508 + k] * rbh))
+                n4 = (w[160 + k] * y0 + w[164 + k] * y1 + w[168 + k] * y2 + w[172 + k] * y3 + w[176 + k] * y4 + w[180 + k] * y5 + w[184 + k] * y6 + w[188 + k] * y7 + w[192 + k] * y8 + w[196 + k] * y9) + ((w[432 + k] * ra0 + w[436 + k] * rb0) + (w[512 + k] * rah + w[516 + k] * rbh))
+                n5 = (w[200 + k] * y0 + w[204 + k] * y1 + w[208 + k] * y2 + w[212 + k] * y3 + w[216 + k] * y4 + w[220 + k] * y5 + w[224 + k] * y6 + w[228 + k] * y7 + w[232 + k] * y8 + w[236 + k] * y9) + ((w[440 + k] * ra0 + w[444 + k] * rb0) + (w[520 + k] * rah + w[524 + k] * rbh))
+                n6 = (w[240 + k] * y0 + w[244 + k] * y1 + w[248 + k] * y2 + w[252 + k] * y3 + w[256 + k] * y4 + w[260 + k] * y5 + w[264 + k] * y6 + w[268 + k] * y7 + w[272 + k] * y8 + w[276 + k] * y9) + ((w[448 + k] * ra0 + w[452 + k] * rb0) + (w[528 + k] * rah + w[532 + k] * rbh))
+                n7 = (w[280 + k] * y0 + w[284 + k] * y1 + w[288 + k] * y2 + w[292 + k] * y3 + w[296 + k] * y4 + w[300 + k] * y5 + w[304 + k] * y6 + w[308 + k] * y7 + w[312 + k] * y8 + w[316 + k] * y9) + ((w[456 + k] * ra0 + w[460 + k] * rb0) + (w[536 + k] * rah + w[540 + k] * rbh)) + ra1
+                n8 = (w[320 + k] * y0 + w[324 + k] * y1 + w[328 + k] * y2 + w[332 + k] * y3 + w[336 + k] * y4 + w[340 + k] * y5 + w[344 + k] * y6 + w[348 + k] * y7 + w[352 + k] * y8 + w[356 + k] * y9) + ((w[464 + k] * ra0 + w[468 + k] * rb0) + (w[544 + k] * rah + w[548 + k] * rbh)) + rb1
+                n9 = (w[360 + k] * y0 + w[364 + k] * y1 + w[368 + k] * y2 + w[372 + k] * y3 + w[376 + k] * y4 + w[380 + k] * y5 + w[384 + k] * y6 + w[388 + k] * y7 + w[392 + k] * y8 + w[396 + k] * y9) + ((w[472 + k] * ra0 + w[476 + k] * rb0) + (w[552 + k] * rah + w[556 + k] * rbh))
+                w[568 + k] = n0
+                w[572 + k] = n1
+                w[576 + k] = n2
+                w[580 + k] = n3
+                w[584 + k] = n4
+                w[588 + k] = n5
+                w[592 + k] = n6
+                w[596 + k] = n7
+                w[600 + k] = n8
+                w[604 + k] = n9
+                seat = n0 - n1 + _B * n4
+                seat_rate = n5 - n6 + _B * n9
+                v0 = abs((w[560 + k] * seat + w[564 + k] * seat_rate) / _M1)
+                m0 = w[608 + k]
+                w[608 + k] = m0 if m0 >= v0 else v0
+                v1 = abs(n3 - qb)
+                m1 = w[612 + k]
+                w[612 + k] = m1 if m1 >= v1 else v1
+                v2 = abs(n2 - qa)
+                m2 = w[616 + k]
+                w[616 + k] = m2 if m2 >= v2 else v2
+                v3 = abs(seat)
+                m3 = w[620 + k]
+                w[620 + k] = m3 if m3 >= v3 else v3
+                v4 = abs(n1 + _A * n4 - n2)
+                m4 = w[624 + k]
+                w[624 + k] = m4 if m4 >= v4 else v4
+                v5 = abs(n1 - (_B + _D) * n4 - n3)
+                m5 = w[628 + k]
+                w[628 + k] = m5 if m5 >= v5 else v5
+                p1 = w[644 + k]
+                c = (p1 if p1 >= v0 else 0.0) if p1 > w[648 + k] else 0.0
+                t0 = w[632 + k]
+                w[632 + k] = t0 if t0 >= c else c
+                c = c if t0 >= c else t0
+                t1 = w[636 + k]
+                w[636 + k] = t1 if t1 >= c else c
+                c = c if t1 >= c else t1
+                t2 = w[640 + k]
+                w[640 + k] = t2 if t2 >= c else c
+                w[648 + k] = p1
+                w[644 + k] = v0
+        else:
+            for k in range(4):
+                y0 = w[568 + k]
+                y1 = w[572 + k]
+                y2 = w[576 + k]
+                y3 = w[580 + k]
+                y4 = w[584 + k]
+                y5 = w[588 + k]
+                y6 = w[592 + k]
+                y7 = w[596 + k]
+                y8 = w[600 + k]
+                y9 = w[604 + k]
+                n0 = (w[0 + k] * y0 + w[4 + k] * y1 + w[8 + k] * y2 + w[12 + k] * y3 + w[16 + k] * y4 + w[20 + k] * y5 + w[24 + k] * y6 + w[28 + k] * y7 + w[32 + k] * y8 + w[36 + k] * y9)
+                n1 = (w[40 + k] * y0 + w[44 + k] * y1 + w[48 + k] * y2 + w[52 + k] * y3 + w[56 + k] * y4 + w[60 + k] * y5 + w[64 + k] * y6 + w[68 + k] * y7 + w[72 + k] * y8 + w[76 + k] * y9)
+                n2 = (w[80 + k] * y0 + w[84 + k] * y1 + w[88 + k] * y2 + w[92 + k] * y3 + w[96 + k] * y4 + w[100 + k] * y5 + w[104 + k] * y6 + w[108 + k] * y7 + w[112 + k] * y8 + w[116 + k] * y9)
+                n3 = (w[120 + k] * y0 + w[124 + k] * y1 + w[128 + k] * y2 + w[132 + k] * y3 + w[136 + k] * y4 + w[140 + k] * y5 + w[144 + k] * y6 + w[148 + k] * y7 + w[152 + k] * y8 + w[156 + k] * y9)
+                n4 = (w[160 + k] * y0 + w[164 + k] * y1 + w[168 + k] * y2 + w[172 + k] * y3 + w[176 + k] * y4 + w[180 + k] * y5 + w[184 + k] * y6 + w[188 + k] * y7 + w[192 + k] * y8 + w[196 + k] * y9)
+                n5 = (w[200 + k] * y0 + w[204 + k] * y1 + w[208 + k] * y2 + w[212 + k] * y3 + w[216 + k] * y4 + w[220 + k] * y5 + w[224 + k] * y6 + w[228 + k] * y7 + w[232 + k] * y8 + w[236 + k] * y9)
+                n6 = (w[240 + k] * y0 + w[244 + k] * y1 + w[248 + k] * y2 + w[252 + k] * y3 + w[256 + k] * y4 + w[260 + k] * y5 + w[264 + k] * y6 + w[268 + k] * y7 + w[272 + k] * y8 + w[276 + k] * y9)
+                n7 = (w[280 + k] * y0 + w[284 + k] * y1 + w[288 + k] * y2 + w[292 + k] * y3 + w[296 + k] * y4 + w[300 + k] * y5 + w[304 + k] * y6 + w[308 + k] * y7 + w[312 + k] * y8 + w[316 + k] * y9)
+                n8 = (w[320 + k] * y0 + w[324 + k] * y1 + w[328 + k] * y2 + w[332 + k] * y3 + w[336 + k] * y4 + w[340 + k] * y5 + w[344 + k] * y6 + w[348 + k] * y7 + w[352 + k] * y8 + w[356 + k] * y9)
+                n9 = (w[360 + k] * y0 + w[364 + k] * y1 + w[368 + k] * y2 + w[372 + k] * y3 + w[376 + k] * y4 + w[380 + k] * y5 + w[384 + k] * y6 + w[388 + k] * y7 + w[392 + k] * y8 + w[396 + k] * y9)
+                w[568 + k] = n0
+                w[572 + k] = n1
+                w[576 + k] = n2
+                w[580 + k] = n3
+                w[584 + k] = n4
+                w[588 + k] = n5
+                w[592 + k] = n6
+                w[596 + k] = n7
+                w[600 + k] = n8
+                w[604 + k] = n9
+                seat = n0 - n1 + _B * n4
+                seat_rate = n5 - n6 + _B * n9
+                v0 = abs((w[560 + k] * seat + w[564 + k] * seat_rate) / _M1)
+                m0 = w[608 + k]
+                w[608 + k] = m0 if m0 >= v0 else v0
+                v1 = abs(n3 - qb)
+                m1 = w[612 + k]
+                w[612 + k] = m1 if m1 >= v1 else v1
+                v2 = abs(n2 - qa)
+                m2 = w[616 + k]
+                w[616 + k] = m2 if m2 >= v2 else v2
+                v3 = abs(seat)
+                m3 = w[620 + k]
+                w[620 + k] = m3 if m3 >= v3 else v3
+                v4 = abs(n1 + _A * n4 - n2)
+                m4 = w[624 + k]
+                w[624 + k] = m4 if m4 >= v4 else v4
+                v5 = abs(n1 - (_B + _D) * n4 - n3)
+                m5 = w[628 + k]
+                w[628 + k] = m5 if m5 >= v5 else v5
+                p1 = w[644 + k]
+                c = (p1 if p1 >= v0 else 0.0) if p1 > w[648 + k] else 0.0
+                t0 = w[632 + k]
+                w[632 + k] = t0 if t0 >= c else c
+                c = c if t0 >= c else t0
+                t1 = w[636 + k]
+                w[636 + k] = t1 if t1 >= c else c
+                c = c if t1 >= c else t1
+                t2 = w[640 + k]
+                w[640 + k] = t2 if t2 >= c else c
+                w[648 + k] = p1
+                w[644 + k] = v0
             if (n & 31) == 31:
                 # At rest: a state this small cannot raise any maximum again, so
                 # the rest of the horizon changes nothing (and would crawl

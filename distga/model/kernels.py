@@ -18,12 +18,12 @@ this order (the *response channels*):
 4. ``|q2 + a q5 - q3|`` rear working space [m]
 5. ``|q2 - (b+d) q5 - q4|`` front working space [m]
 
-Two integrators of the same classical RK4 scheme are here:
+Two integrators of the same classical RK4 scheme exist:
 
-* ``reference_response``: one design at a time, one RK4 stage after another, the
-  derivative formed from M, C and K. Written the obvious way; the check for the
+* ``reference.reference_response``: one design at a time, one RK4 stage after another,
+  the derivative formed from M, C and K. Written the obvious way; the check for the
   fast path.
-* ``analyse_batch``: a linear time-invariant system makes one RK4 step exactly
+* ``analyse_batch`` (here): a linear time-invariant system makes one RK4 step exactly
   ``y <- P y + G0 r(t) + G1 r(t + h/2) + G2 r(t + h)`` with
   ``P = I + H + H^2/2 + H^3/6 + H^4/24`` (``H = h A``),
   ``G0 = h/6 (I + H + H^2/2 + H^3/4) E``, ``G1 = h/6 (4 I + 2 H + H^2/2) E`` and
@@ -43,16 +43,21 @@ from numba import njit
 from . import params as _p
 from ._block import (
     LANES,
+    LOCAL_PEAKS,
     NARROW_LANES,
     ROW_G0,
     ROW_G1,
+    ROW_LAST,
+    ROW_LOCAL,
     ROW_P,
     ROW_PEAK,
     ROW_X,
     ROW_Y,
     ROWS,
     run_block,
+    run_block_local,
     run_block_narrow,
+    run_block_narrow_local,
 )
 
 NQ = 5
@@ -127,114 +132,6 @@ def road(t, wavelength):
     if t < 0.0 or t > 2.0 * wavelength / _p.V:
         return 0.0, 0.0
     return 0.5 * _p.H * (np.cos(w * t) - 1.0), -0.5 * _p.H * w * np.sin(w * t)
-
-
-@njit(cache=True)
-def _channels(x, q, qd, qa, qb, m1):
-    """The six response channels (signed) at one instant."""
-    seat = q[0] - q[1] + _B * q[4]
-    seat_rate = qd[0] - qd[1] + _B * qd[4]
-    acc = -(x[0] * seat + x[1] * seat_rate) / m1
-    return (
-        acc,
-        q[3] - qb,
-        q[2] - qa,
-        seat,
-        q[1] + _A * q[4] - q[2],
-        q[1] - (_B + _D) * q[4] - q[3],
-    )
-
-
-@njit(cache=True)
-def _reference_derivative(t, y, m, C, K, wavelength, tau, dy):
-    """``dy = y'`` at time ``t``: ``q'' = M^-1 (f(t) - C q' - K q)``."""
-    qa, qad = road(t - tau, wavelength)
-    qb, qbd = road(t, wavelength)
-    for i in range(NQ):
-        s = 0.0
-        if i == 2:
-            s = _KT * qa + _CT * qad
-        elif i == 3:
-            s = _KT * qb + _CT * qbd
-        for j in range(NQ):
-            s -= C[i, j] * y[NQ + j] + K[i, j] * y[j]
-        dy[i] = y[NQ + i]
-        dy[NQ + i] = s / m[i]
-
-
-@njit(cache=True)
-def _reference_step(t, y, dt, m, C, K, wavelength, tau, k1, k2, k3, k4, tmp):
-    """One classical RK4 step of ``y`` (in place) from ``t`` to ``t + dt``."""
-    _reference_derivative(t, y, m, C, K, wavelength, tau, k1)
-    for i in range(NY):
-        tmp[i] = y[i] + 0.5 * dt * k1[i]
-    _reference_derivative(t + 0.5 * dt, tmp, m, C, K, wavelength, tau, k2)
-    for i in range(NY):
-        tmp[i] = y[i] + 0.5 * dt * k2[i]
-    _reference_derivative(t + 0.5 * dt, tmp, m, C, K, wavelength, tau, k3)
-    for i in range(NY):
-        tmp[i] = y[i] + dt * k3[i]
-    _reference_derivative(t + dt, tmp, m, C, K, wavelength, tau, k4)
-    for i in range(NY):
-        y[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-
-
-@njit(cache=True)
-def reference_response(x, wavelength, dt, n_steps):
-    """Plain stepping RK4 of one design on one road profile, full history.
-
-    Parameters
-    ----------
-    x : (8,) design [N/m, N s/m]
-    wavelength : road profile length lambda [m]
-    dt : step [s]; n_steps : number of steps (samples t_n = n dt, n = 0..n_steps)
-
-    Returns
-    -------
-    t (N+1,) [s], y (N+1, 10) state [m, rad, m/s, rad/s], acc (N+1,) seat
-    acceleration q1'' [m/s^2], road (N+1, 2) = (qA, qB) [m].
-    """
-    m, C, K = assemble_mck(x)
-    tau = _p.WHEELBASE / _p.V
-    t = np.empty(n_steps + 1)
-    ys = np.zeros((n_steps + 1, NY))
-    acc = np.zeros(n_steps + 1)
-    rq = np.zeros((n_steps + 1, 2))
-    y = np.zeros(NY)
-    k1, k2, k3, k4, tmp = np.empty(NY), np.empty(NY), np.empty(NY), np.empty(NY), np.empty(NY)
-    for n in range(n_steps + 1):
-        if n > 0:
-            _reference_step((n - 1) * dt, y, dt, m, C, K, wavelength, tau, k1, k2, k3, k4, tmp)
-        tn = n * dt
-        t[n] = tn
-        ys[n] = y
-        rq[n, 0] = road(tn - tau, wavelength)[0]
-        rq[n, 1] = road(tn, wavelength)[0]
-        _reference_derivative(tn, y, m, C, K, wavelength, tau, k1)
-        acc[n] = k1[NQ]
-    return t, ys, acc, rq
-
-
-@njit(cache=True)
-def reference_peaks(x, wavelength, dt, n_steps):
-    """Channel maxima (6,) of one design on one profile by plain stepping RK4."""
-    m, C, K = assemble_mck(x)
-    tau = _p.WHEELBASE / _p.V
-    y = np.zeros(NY)
-    k1, k2, k3, k4, tmp = np.empty(NY), np.empty(NY), np.empty(NY), np.empty(NY), np.empty(NY)
-    peaks = np.zeros(NCHAN)
-    for n in range(n_steps + 1):
-        if n > 0:
-            _reference_step((n - 1) * dt, y, dt, m, C, K, wavelength, tau, k1, k2, k3, k4, tmp)
-        tn = n * dt
-        qa = road(tn - tau, wavelength)[0]
-        qb = road(tn, wavelength)[0]
-        ch = _channels(x, y[:NQ], y[NQ:], qa, qb, _M1)
-        for c in range(NCHAN):
-            v = abs(ch[c])
-            if not v <= peaks[c]:
-                peaks[c] = v
-    return peaks
 
 
 @njit(cache=True)
@@ -334,13 +231,28 @@ def analyse_batch_on(X, r0, rh, qs, n_forced, dt):
 
     Releases the GIL, so another thread (the MPI master's) can run meanwhile.
     """
+    peaks, _, ok = _analyse(X, r0, rh, qs, n_forced, dt, False)
+    return peaks, ok
+
+
+@njit(cache=True, nogil=True)
+def analyse_batch_local_on(X, r0, rh, qs, n_forced, dt):
+    """``analyse_batch_on`` and ``local`` (n, p, LOCAL_PEAKS): the largest local maxima
+    in time of channel 0 on each profile, largest first (0 where fewer); the first is
+    that channel's maximum, bitwise."""
+    return _analyse(X, r0, rh, qs, n_forced, dt, True)
+
+
+@njit(cache=True, nogil=True)
+def _analyse(X, r0, rh, qs, n_forced, dt, local):
     n = X.shape[0]
     npro = r0.shape[0]
     n_steps = rh.shape[1]
     peaks = np.zeros((n, npro, NCHAN))
+    tops = np.zeros((n, npro, LOCAL_PEAKS))
     ok = np.ones(n, dtype=np.bool_)
     if n == 0:
-        return peaks, ok
+        return peaks, tops, ok
     g2 = dt / 6.0 / _MT
     wide = np.zeros(ROWS * LANES)
     narrow = np.zeros(ROWS * NARROW_LANES)
@@ -353,10 +265,7 @@ def analyse_batch_on(X, r0, rh, qs, n_forced, dt):
             # pad the last block with copies of the last design
             _fill_lane(X[min(start + k, n - 1)], dt, w, k, lanes)
         for p in range(npro):
-            if lanes == NARROW_LANES:
-                run_block_narrow(w, g2, r0[p], rh[p], qs[p], n_forced[p], n_steps)
-            else:
-                run_block(w, g2, r0[p], rh[p], qs[p], n_forced[p], n_steps)
+            _run(w, lanes, local, g2, r0[p], rh[p], qs[p], n_forced[p], n_steps)
             for k in range(lanes):
                 d = start + k
                 if d >= n:
@@ -369,5 +278,33 @@ def analyse_batch_on(X, r0, rh, qs, n_forced, dt):
                 for i in range(NY):
                     if not abs(w[(ROW_Y + i) * lanes + k]) <= DIVERGENCE_LIMIT:
                         ok[d] = False
+                if local:
+                    _local_tops(w, lanes, k, tops[d, p])
         start += lanes
-    return peaks, ok
+    return peaks, tops, ok
+
+
+@njit(cache=True, nogil=True)
+def _run(w, lanes, local, g2, r0, rh, qs, n_forced, n_steps):
+    """The block integrator for ``lanes`` designs (with local maxima or not)."""
+    if local:
+        if lanes == NARROW_LANES:
+            run_block_narrow_local(w, g2, r0, rh, qs, n_forced, n_steps)
+        else:
+            run_block_local(w, g2, r0, rh, qs, n_forced, n_steps)
+    elif lanes == NARROW_LANES:
+        run_block_narrow(w, g2, r0, rh, qs, n_forced, n_steps)
+    else:
+        run_block(w, g2, r0, rh, qs, n_forced, n_steps)
+
+
+@njit(cache=True, nogil=True)
+def _local_tops(w, lanes, k, out):
+    """Lane ``k``'s local maxima rows into ``out``, the last sample among them where
+    channel 0 rose to it (a maximum at the end of the horizon)."""
+    last = w[ROW_LAST * lanes + k]
+    c = last if last > w[(ROW_LAST + 1) * lanes + k] else 0.0
+    for j in range(LOCAL_PEAKS):
+        t = w[(ROW_LOCAL + j) * lanes + k]
+        out[j] = t if t >= c else c
+        c = c if t >= c else t

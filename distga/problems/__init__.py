@@ -54,7 +54,8 @@ def _user_problem(**spec) -> UserProblem:
 
 PROBLEMS: Registry[ProblemKind] = Registry("problem.kind")
 PROBLEMS.register(
-    "suspension", ProblemKind(SuspensionProblem, ("variant", "dt", "t_end", "repeat", "bounds"))
+    "suspension",
+    ProblemKind(SuspensionProblem, ("variant", "dt", "t_end", "repeat", "bounds", "peaks")),
 )
 PROBLEMS.register("analytic", ProblemKind(AnalyticProblem, ("n_var", "work")))
 PROBLEMS.register("class", ProblemKind(_user_problem, ("class", "params")))

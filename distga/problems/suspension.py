@@ -7,10 +7,11 @@ import math
 import numpy as np
 
 from ..model import analyse_batch_on, params, road_table
-from ..model.kernels import LANES
+from ..model.kernels import LANES, LOCAL_PEAKS, NCHAN, analyse_batch_local_on
 from .base import Evaluation, check_designs, is_integer, is_real
 
 VARIANTS = ("active", "passive")
+PEAKS = ("profiles", "local")  # what ``peaks`` holds (the class docstring)
 MAX_STEPS = 10**6  # RK4 steps of a horizon (the paper: 2000)
 MAX_REPEAT = 10**6  # the cost knob: analyses of each design
 
@@ -62,10 +63,14 @@ class SuspensionProblem:
     repeat : analyse each design this many times (a cost knob for scaling
         studies; the result is the same)
     bounds : optional ``{name: (lower, upper)}`` overriding Table 1
+    peaks : ``"profiles"``: ``peaks`` (n, 2) holds the peak |q1''| of each profile;
+        ``"local"``: (n, 6) the three largest local maxima in time of |q1''| on each
+        profile (profile 0's first, largest first). The objective is the largest of
+        them either way; ``local`` lets the continuous refinement see every smooth
+        piece of that maximum, not only the profiles'.
 
     ``evaluate(X)`` returns ``objective`` f [m/s^2], ``constraints`` g1..g6
-    (g1 in m/s^2, the rest in m), ``peaks`` (n, 2) peak |q1''| per profile and
-    ``diverged``.
+    (g1 in m/s^2, the rest in m), ``peaks`` and ``diverged``.
     """
 
     n_constraints = 6
@@ -80,9 +85,14 @@ class SuspensionProblem:
         t_end: float = params.T_END,
         repeat: int = 1,
         bounds: dict[str, tuple[float, float]] | None = None,
+        peaks: str = "profiles",
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {', '.join(VARIANTS)}; got {variant!r}")
+        if peaks not in PEAKS:
+            raise ValueError(f"peaks must be one of {', '.join(PEAKS)}; got {peaks!r}")
+        self.local = peaks == "local"
+        self.n_peaks = len(params.LAMBDAS) * (LOCAL_PEAKS if self.local else 1)
         if not (is_real(dt) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive number of seconds; got {dt!r}")
         if not (is_real(t_end) and math.isfinite(t_end) and t_end > 0):
@@ -136,6 +146,8 @@ class SuspensionProblem:
         }
         if custom:  # make_problem(describe()) gives this problem back
             out["bounds"] = custom
+        if self.local:
+            out["peaks"] = "local"
         return out
 
     def full_designs(self, X: np.ndarray) -> np.ndarray:
@@ -149,9 +161,13 @@ class SuspensionProblem:
     def evaluate(self, X: np.ndarray) -> Evaluation:
         X = check_designs(X, self.names)
         full = self.full_designs(X)
+        tops = None
         for _ in range(self.repeat):
-            chans, ok = analyse_batch_on(full, *self._roads, self.dt)
-        return self._evaluation(chans, ok)
+            if self.local:
+                chans, tops, ok = analyse_batch_local_on(full, *self._roads, self.dt)
+            else:
+                chans, ok = analyse_batch_on(full, *self._roads, self.dt)
+        return self._evaluation(chans, ok, tops)
 
     # -- the analysis in parts: one road profile each (finer work for load balance) --
     @property
@@ -160,28 +176,35 @@ class SuspensionProblem:
         return len(self._roads[3])
 
     def evaluate_part(self, X: np.ndarray, part: int) -> np.ndarray:
-        """Road profile ``part`` of ``evaluate(X)``: (n, 7) channel maxima, then 1.0 where
-        the integration stayed finite. ``combine`` of every part is ``evaluate``, bitwise."""
+        """Road profile ``part`` of ``evaluate(X)``: (n, 6) channel maxima (then its local
+        maxima, with ``peaks = "local"``), then 1.0 where the integration stayed finite.
+        ``combine`` of every part is ``evaluate``, bitwise."""
         if not (isinstance(part, (int, np.integer)) and 0 <= part < self.n_parts):
             raise ValueError(f"part must be an integer in 0..{self.n_parts - 1}; got {part!r}")
         X = check_designs(X, self.names)
         full = self.full_designs(X)
         one = tuple(a[part : part + 1] for a in self._roads)
+        cols = []
         for _ in range(self.repeat):
-            chans, ok = analyse_batch_on(full, *one, self.dt)
-        return np.column_stack([chans[:, 0, :], ok.astype(np.float64)])
+            if self.local:
+                chans, tops, ok = analyse_batch_local_on(full, *one, self.dt)
+                cols = [tops[:, 0, :]]
+            else:
+                chans, ok = analyse_batch_on(full, *one, self.dt)
+        return np.column_stack([chans[:, 0, :], *cols, ok.astype(np.float64)])
 
     def combine(self, parts: list[np.ndarray]) -> Evaluation:
         """The ``Evaluation`` of ``evaluate_part``'s results for parts 0, 1, ..."""
-        chans = np.stack([p[:, :-1] for p in parts], axis=1)
+        chans = np.stack([p[:, :NCHAN] for p in parts], axis=1)
+        tops = np.stack([p[:, NCHAN:-1] for p in parts], axis=1) if self.local else None
         ok = np.logical_and.reduce([p[:, -1] != 0.0 for p in parts])
-        return self._evaluation(chans, ok)
+        return self._evaluation(chans, ok, tops)
 
-    def _evaluation(self, chans: np.ndarray, ok: np.ndarray) -> Evaluation:
+    def _evaluation(self, chans: np.ndarray, ok: np.ndarray, tops=None) -> Evaluation:
         worst = chans.max(axis=1)  # (n, 6) maxima over the profiles
         constraints = worst - _LIMITS
         objective = worst[:, 0].copy()
-        peaks = chans[:, :, 0].copy()
+        peaks = chans[:, :, 0].copy() if tops is None else tops.reshape(len(chans), -1)
         diverged = ~ok
         objective[diverged] = np.inf
         constraints[diverged] = np.inf
