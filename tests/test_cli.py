@@ -179,6 +179,11 @@ def _catalogue(tmp_path):
             ["run", job("v.toml", "[problem]\nvariant = 'semi'"), "--out", out],
             "allowed: active, passive",
         ),
+        (
+            ["run", ACTIVE, "--out", out, "--set", "problem.peaks=all"],
+            "problem.peaks: 'all' is not allowed; allowed: profiles, local",
+        ),
+        (["run", ACTIVE, "--out", out, "--set", "hybrid.line_search=-1"], "hybrid.line_search"),
         (["run", ACTIVE, "--out", str(tmp_path / "missing" / "x.h5")], "does not exist"),
         (["run", ACTIVE, "--out", str(tmp_path / "ok.h5")], "file exists"),
         (["run", ACTIVE, "--out", out, "--set", "ga.population"], "section.key=value"),

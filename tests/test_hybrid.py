@@ -225,6 +225,30 @@ def test_starts_in_lockstep_share_batches_and_each_ends_as_it_would_alone():
     assert rounds < len(sizes) and max(sizes) <= 3  # alone: one start's requests a batch
 
 
+def test_a_start_ends_when_its_line_search_needs_more_than_line_search_points():
+    def kinked(X):  # a kink at the optimum that no peak describes: line searches fail there
+        X = np.atleast_2d(X)
+        f = np.abs(X[:, 0] - 0.3) + np.abs(X[:, 1] - 0.6) + 0.1 * X[:, 0] ** 2
+        return SimpleNamespace(objective=f, constraints=X[:, :0])
+
+    def longest_line_search(cap):
+        sizes = []
+
+        def counted(X):
+            sizes.append(len(X))
+            return kinked(X)
+
+        (r,) = slsqp_refine(np.array([[0.9, 0.1]]), *box, counted, lambda: False, line_search=cap)
+        runs = "".join("p" if k == 1 else "j" for k in sizes[1:]).split("j")
+        return max(len(run) for run in runs), len(sizes), r
+
+    box = np.zeros(2), np.ones(2)
+    free, free_batches, _ = longest_line_search(0)
+    capped, capped_batches, r = longest_line_search(2)
+    assert free > 2 and capped == 2 and capped_batches < free_batches
+    assert kinked(r[0]).objective[0] == r[1] < kinked(np.array([0.9, 0.1])).objective[0]
+
+
 def test_lockstep_starts_stop_together_once_the_evaluations_are_spent():
     asked = []
 

@@ -28,10 +28,11 @@ class _Start:
     runs the solver on to its next request. Keeps every evaluation it has seen (a design
     seen before is not asked for again) and the best design among them."""
 
-    def __init__(self, u0, lower, width, fd_step, max_iterations, patience, path) -> None:
+    def __init__(self, u0, lower, width, options, path) -> None:
         self.lower, self.width, self.u0, self.n = lower, width, u0, len(u0)
-        self.fd_step, self.max_iterations = fd_step, max_iterations
-        self.patience, self.path = patience, path
+        self.fd_step, self.max_iterations, self.patience, self.line_search = options
+        self.path = path
+        self.points = 0  # the points of the line search under way
         self.seen: dict[bytes, tuple[float, np.ndarray, np.ndarray]] = {}
         self.best: tuple[np.ndarray, float, np.ndarray] | None = None
         self.best_violation = 0.0
@@ -101,6 +102,10 @@ class _Start:
             slsqp(s.state, self.fx, s.grad, s.C, s.d, s.x, s.mult, s.xl, s.xu, s.buffer, s.indices)
             mode = s.state["mode"]
             if mode == 1:  # its objective and constraints at s.x
+                self.points += 1
+                if self.line_search and self.points > self.line_search:
+                    self.X = None  # a step that fails this often: at a kink, or converged
+                    return
                 x = self.designs(s.x[:n])
                 key = x.tobytes()
                 r = self.seen.get(key)
@@ -111,13 +116,14 @@ class _Start:
             elif mode != -1:  # converged, or out of iterations
                 self.X = None
                 return
-            elif self._ask_jacobian():  # their Jacobians there
+            elif self._ask_jacobian():  # their Jacobians there (a line search ended)
                 return
 
     def _ask_jacobian(self) -> bool:
         """Ask for the forward-difference designs at the solver's point; False where
         every one was seen (the Jacobian is in), True where asked or the run ended."""
         self.improved += 1
+        self.points = 0
         if self.patience and self.improved > self.patience:
             self.X = None
             return True
@@ -177,13 +183,15 @@ def slsqp_refine(
     max_iterations: int = 100,
     patience: int = 0,
     path: list | None = None,
+    line_search: int = 0,
 ) -> list[tuple[np.ndarray, float, np.ndarray] | None]:
     """Refine each row of ``starts`` (designs) inside [lower, upper] subject to g <= 0,
     the runs in lockstep, a round of requests one call of ``evaluate``. Returns each
     start's best design seen (feasibility first) as (design, objective, constraints), or
     None where nothing was evaluated. A run stops when SLSQP ends (converged or
     ``max_iterations``) or, with ``patience``, after that many iterations without a
-    better design; all stop once ``spent()`` turns true (checked before each round).
+    better design, or (``line_search``) once a line search needs more than that many
+    points; all stop once ``spent()`` turns true (checked before each round).
     ``path``, a list, gets the design of every iterate (where a Jacobian is taken)."""
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
     runs = [
@@ -191,9 +199,7 @@ def slsqp_refine(
             np.clip((np.asarray(s, float) - lower) / (upper - lower), 0.0, 1.0),
             lower,
             upper - lower,
-            fd_step,
-            max_iterations,
-            patience,
+            (fd_step, max_iterations, patience, line_search),
             path,
         )
         for s in starts

@@ -54,6 +54,7 @@ class HybridConfig:
     fd_step: float = 1e-5
     max_iterations: int = 100
     patience: int = 10
+    line_search: int = 5
     evaluations: int = 2000
     regrid: bool = True
     regrid_steps: int = 10
@@ -82,6 +83,8 @@ class HybridConfig:
         "fd_step": "in (0, 0.5): the difference step, a share of each variable's range",
         "max_iterations": "an integer >= 1: SLSQP iterations a start at most",
         "patience": "an integer >= 0: iterations without a better design before a start ends",
+        "line_search": "an integer >= 0: a start ends when a line search needs more than "
+        "that many points (0: SLSQP's own limit, 11)",
         "evaluations": "an integer >= 0: designs the grid and continuous phases ask for in all",
         "regrid": "true or false: search the grid again near the refined designs",
         "regrid_steps": "an integer >= 0: sweeps of that search at most",
@@ -255,6 +258,7 @@ def _continuous(found, grid: Encoding, config: HybridConfig, ev, asked, path: li
         config.max_iterations,
         config.patience,
         path,
+        config.line_search,
     )
     refined = None
     for r in results:
