@@ -17,6 +17,7 @@ import numpy as np
 
 from distga.config import Job, job_from_text
 from distga.model.params import ACTIVE_NAMES, LAMBDAS, PASSIVE_NAMES
+from distga.problems.suspension import profile_maxima
 from distga.runlog import DAMAGED, RunLogError, RunReader, read_retrying
 
 FINISHED = ("converged", "max_generations", "target_reached")
@@ -135,10 +136,8 @@ class Run:
     def profile_peaks(self) -> tuple[float, ...]:
         """The best design's peak of each road profile (a suspension run's logged peaks
         are each profile's local maxima, largest first, where ``problem.peaks = "local"``)."""
-        p = np.asarray(self.best["peaks"], float)
-        if self.job.values["problem"].get("peaks") == "local":
-            p = p.reshape(len(LAMBDAS), -1)[:, 0]
-        return tuple(float(v) for v in p)
+        kind = self.job.values["problem"].get("peaks", "profiles")
+        return tuple(float(v) for v in profile_maxima(self.best["peaks"], kind))
 
     def summary(self) -> dict:
         b = self.best

@@ -172,12 +172,9 @@ def _track_local(ind: str, lanes: int) -> str:
     ]
     for j in range(LOCAL_PEAKS):
         row = _at(ROW_LOCAL + j, lanes)
-        lines.append(f"{ind}t{j} = {row}")
+        lines += [f"{ind}t{j} = {row}", f"{ind}{row} = t{j} if t{j} >= c else c"]
         if j < LOCAL_PEAKS - 1:  # the smaller one moves down a row
-            lines.append(f"{ind}{row} = t{j} if t{j} >= c else c")
             lines.append(f"{ind}c = c if t{j} >= c else t{j}")
-        else:
-            lines.append(f"{ind}{row} = t{j} if t{j} >= c else c")
     lines += [f"{ind}{before} = p1", f"{ind}{last} = v0"]
     return "\n".join(lines)
 

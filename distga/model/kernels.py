@@ -249,7 +249,7 @@ def _analyse(X, r0, rh, qs, n_forced, dt, local):
     npro = r0.shape[0]
     n_steps = rh.shape[1]
     peaks = np.zeros((n, npro, NCHAN))
-    tops = np.zeros((n, npro, LOCAL_PEAKS))
+    tops = np.zeros((n, npro, LOCAL_PEAKS if local else 0))
     ok = np.ones(n, dtype=np.bool_)
     if n == 0:
         return peaks, tops, ok

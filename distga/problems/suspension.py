@@ -16,6 +16,13 @@ MAX_STEPS = 10**6  # RK4 steps of a horizon (the paper: 2000)
 MAX_REPEAT = 10**6  # the cost knob: analyses of each design
 
 
+def profile_maxima(peaks, kind: str = "profiles") -> np.ndarray:
+    """Each road profile's peak |q1''| from a design's logged ``peaks`` of the layout
+    ``kind`` (``SuspensionProblem``'s ``peaks`` argument)."""
+    p = np.asarray(peaks, np.float64)
+    return p.reshape(len(params.LAMBDAS), -1)[:, 0] if kind == "local" else p
+
+
 def steps_of(t_end: float, dt: float) -> int:
     """The RK4 steps of a horizon ``t_end`` in steps ``dt`` (both > 0), or ``ValueError``:
     at most ``MAX_STEPS`` of them (the road tables hold every step), a whole number."""
@@ -160,14 +167,18 @@ class SuspensionProblem:
 
     def evaluate(self, X: np.ndarray) -> Evaluation:
         X = check_designs(X, self.names)
-        full = self.full_designs(X)
-        tops = None
+        chans, tops, ok = self._analyse(self.full_designs(X), self._roads)
+        return self._evaluation(chans, ok, tops)
+
+    def _analyse(self, full: np.ndarray, roads: tuple) -> tuple:
+        """The kernel's (channel maxima, local maxima or None, ok) on ``roads``, run
+        ``repeat`` times."""
         for _ in range(self.repeat):
             if self.local:
-                chans, tops, ok = analyse_batch_local_on(full, *self._roads, self.dt)
+                chans, tops, ok = analyse_batch_local_on(full, *roads, self.dt)
             else:
-                chans, ok = analyse_batch_on(full, *self._roads, self.dt)
-        return self._evaluation(chans, ok, tops)
+                (chans, ok), tops = analyse_batch_on(full, *roads, self.dt), None
+        return chans, tops, ok
 
     # -- the analysis in parts: one road profile each (finer work for load balance) --
     @property
@@ -182,15 +193,9 @@ class SuspensionProblem:
         if not (isinstance(part, (int, np.integer)) and 0 <= part < self.n_parts):
             raise ValueError(f"part must be an integer in 0..{self.n_parts - 1}; got {part!r}")
         X = check_designs(X, self.names)
-        full = self.full_designs(X)
         one = tuple(a[part : part + 1] for a in self._roads)
-        cols = []
-        for _ in range(self.repeat):
-            if self.local:
-                chans, tops, ok = analyse_batch_local_on(full, *one, self.dt)
-                cols = [tops[:, 0, :]]
-            else:
-                chans, ok = analyse_batch_on(full, *one, self.dt)
+        chans, tops, ok = self._analyse(self.full_designs(X), one)
+        cols = [] if tops is None else [tops[:, 0, :]]
         return np.column_stack([chans[:, 0, :], *cols, ok.astype(np.float64)])
 
     def combine(self, parts: list[np.ndarray]) -> Evaluation:
