@@ -92,19 +92,29 @@ class Columns:
         if CHECKSUM in g:
             self.sums = (CHECKSUM, g[CHECKSUM], h5py.h5t.py_create(g[CHECKSUM].dtype))
         r = f[REFINED]
-        self.refined = {n: r[n] for n in ("design", "objective", "constraints", "feasible")}
+        self.refined = [
+            (r[n], h5py.h5t.py_create(r[n].dtype))
+            for n in ("design", "objective", "constraints", "feasible")
+        ]
+        # the marker and the columns' length, kept here: the attribute's read and the
+        # columns' lookups by name cost as much as a batch's rows
+        self.rows = int(f.attrs[MARKER])
+        self.extent = max([self.rows, *(ds.shape[0] for _, ds, _ in self.all())])
+        self.counts: dict[str, h5py.h5a.AttrID] = {}  # opened after the switch to SWMR
+
+    def all(self):
+        """The bound columns, the checksums' too."""
+        return self.columns if self.sums is None else [*self.columns, self.sums]
 
     def append(self, rows: dict, analyses: int) -> int:
         """Write a batch of rows after the committed ones, flush, then raise the marker
         and the analyses count and flush again; the rows committed after it."""
-        f = self.f
-        start = int(f.attrs[MARKER])
-        n = len(rows["objective"])
-        columns = self.columns
-        arrays = [np.ascontiguousarray(rows[name], dtype=ds.dtype) for name, ds, _ in columns]
+        start, n = self.rows, len(rows["objective"])
+        columns = self.all()
+        arrays = [np.ascontiguousarray(rows[name], dtype=ds.dtype) for name, ds, _ in self.columns]
         if self.sums is not None:
-            columns = [*columns, self.sums]
             arrays.append(checksums.rows_crc(arrays, n))
+        self.extent = max(self.extent, start + n)
         for (_, ds, mtype), arr in zip(columns, arrays):
             tail = ds.shape[1:]
             dsid = ds.id
@@ -113,23 +123,38 @@ class Columns:
                 fspace = dsid.get_space()
                 fspace.select_hyperslab((start, *(0,) * len(tail)), (n, *tail))
                 dsid.write(h5py.h5s.create_simple(arr.shape), fspace, arr, mtype=mtype)
-        f.flush()
-        set_count(f, MARKER, start + n)
-        set_count(f, "analyses", analyses)
-        f.flush()
-        return start + n
+        self.f.flush()
+        self.set_count(MARKER, start + n)
+        self.set_count("analyses", analyses)
+        self.f.flush()
+        self.rows = start + n
+        return self.rows
 
     def set_refined(self, design, objective, constraints, feasible) -> None:
-        r = self.refined
-        r["design"][...] = np.asarray(design, np.float64)
-        r["objective"][...] = float(objective)
-        r["constraints"][...] = np.asarray(constraints, np.float64)
-        r["feasible"][...] = bool(feasible)
-        self.f.flush()
+        """Write the refined design; the next commit or the close puts it on disk (a
+        run killed before then has not finished: its resume writes it again)."""
+        values = (
+            np.asarray(design, np.float64),
+            np.array(objective, np.float64),
+            np.asarray(constraints, np.float64),
+            np.array(feasible, np.bool_),
+        )
+        for (ds, mtype), v in zip(self.refined, values):
+            ds.id.write(h5py.h5s.ALL, h5py.h5s.ALL, np.ascontiguousarray(v), mtype=mtype)
+
+    def set_count(self, name: str, value: int) -> None:
+        """``set_count`` through an attribute opened once (SWMR refuses to start while
+        attributes are open, so each is opened at its first write)."""
+        if name not in self.counts:
+            self.counts[name] = h5py.h5a.open(self.f.id, name.encode())
+        self.counts[name].write(np.array(value, dtype=np.int64))
 
     def trim(self) -> None:
-        """Cut the rows past the marker (``trim``)."""
-        trim(self.f)
+        """Cut the rows past the marker (``trim``): only a failed append leaves any."""
+        if self.extent != self.rows:
+            for _, ds, _ in self.all():
+                ds.id.set_extent((self.rows, *ds.shape[1:]))
+            self.extent = self.rows
 
 
 def trim(f: h5py.File) -> None:

@@ -294,7 +294,7 @@ class WriterProcess(Channel):
     def end_generations(self) -> None:
         """The last generation is in: the writer cuts the generations' datasets to length
         now (sent at once), while this process goes on, not at the close."""
-        self._call("trim_generations", reply=True)
+        self._call("end_generations", reply=True)
         self._keep_up()
 
     def set_best(self, **values) -> None:

@@ -346,7 +346,10 @@ class RunWriter:
 
     def set_analyses(self, analyses: int) -> None:
         """The root attribute ``analyses``: the run's analyses over every phase."""
-        refinement.set_count(self.f, "analyses", analyses)
+        if self._refinement is not None:
+            self._refinement.set_count("analyses", analyses)
+        else:
+            refinement.set_count(self.f, "analyses", analyses)
 
     def check_in_place(self) -> None:
         """Raise unless the log's path still names this file (not deleted, not replaced
@@ -373,6 +376,14 @@ class RunWriter:
                 r.trim(self.generations)
         if self._sums is not None:
             self._sums.trim(self.generations)
+
+    def end_generations(self) -> None:
+        """The last generation is committed: cut the generations' datasets to length and
+        let go of them now, so the close has fewer objects to close (a generation written
+        after this fails)."""
+        self.trim_generations()
+        self._pop_rows, self._timing_rows, self._sums, self._last_rows = [], {}, None, {}
+        self.pops, self.timing = [], None
 
     def close(self) -> None:
         """Cut every dataset to the committed generations and close the file (then raise
