@@ -62,7 +62,8 @@ class HybridStage:
         self.analyse = analyse
         self.stop_requested = stop_requested
         self.say = say
-        self.archive = EliteArchive(config.elites, config.min_distance)
+        self._archive = EliteArchive(config.elites, config.min_distance)
+        self._generations: list[tuple] = []  # the GA's, not yet in the archive
         self.island = island
         self.ga_config, self.fitness_config = ga_config, fitness_config  # memetic steps
         self.replay: dict[int, dict] = {}  # logged batches by step
@@ -80,9 +81,19 @@ class HybridStage:
 
     # -- the GA's part ------------------------------------------------------
     def add_generation(self, genomes: np.ndarray, evaluation) -> None:
-        self.archive.add(
-            self.encoding.levels(genomes), evaluation.objective, evaluation.constraints
-        )
+        """Keep a generation for the archive: the generations go in together when it is
+        next used (one decode for the whole GA instead of one a generation)."""
+        self._generations.append((genomes, evaluation.objective, evaluation.constraints))
+
+    @property
+    def archive(self) -> EliteArchive:
+        """The distinct elites' archive, with every generation added so far."""
+        if self._generations:
+            G, F, C = zip(*self._generations)
+            self._generations = []
+            L = self.encoding.levels(np.vstack(G))
+            self._archive.add(L, np.concatenate(F), np.vstack(C))
+        return self._archive
 
     @property
     def memetic(self) -> bool:
