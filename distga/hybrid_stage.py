@@ -168,6 +168,7 @@ class HybridStage:
         self.base, self.ran = base_analyses, True
         self.step, self.generation = max(first_step, self.step), generation
         self.writer = writer
+        self.flushed_at = time.monotonic()  # the first batch waits its period like the rest
         try:
             result = refine(self.archive.elites(), self.encoding, self.config, self._evaluate)
         finally:
