@@ -203,6 +203,8 @@ class HybridStage:
         if self.stop_requested():
             self.flush()
             raise Interrupted("stop requested", dropped)
+        if self.pending and self.pending[-1][1] != phase:
+            self.flush()  # a phase's rows: the next phase's batches cover the writer's work
         t0 = time.perf_counter()
         try:
             e, analysed = self._analysed(designs, levels)

@@ -88,9 +88,9 @@ def evaluation_of(e) -> Evaluation:
 
 def log_rows(batches: list[tuple], island: int) -> dict:
     """The run log's refinement rows of queued batches (step, phase, generation, designs,
-    evaluation, analysed), committed together every ``FLUSH_SECONDS``: a killed run
-    loses at most those, which a resume analyses again (the same designs, the same
-    result)."""
+    evaluation, analysed), committed together at a phase's end and every ``FLUSH_SECONDS``
+    within one: a killed run loses at most those, which a resume analyses again (the same
+    designs, the same result)."""
     n = [len(b[3]) for b in batches]
     es = [b[4] for b in batches]
 
