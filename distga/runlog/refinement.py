@@ -72,10 +72,21 @@ def ensure_analyses(f: h5py.File) -> None:
         f.attrs["analyses"] = np.int64(0)
 
 
-def set_count(f: h5py.File, name: str, value: int) -> None:
-    """Overwrite the integer root attribute ``name`` in place (allowed under SWMR)."""
-    attr = h5py.h5a.open(f.id, name.encode())
-    attr.write(np.array(value, dtype=np.int64))
+class Counts:
+    """The integer root attributes of an open log (the markers, ``analyses``), each
+    overwritten in place (allowed under SWMR) through a handle opened at its first
+    write: SWMR refuses to start while attributes are open, and an attribute's lookup
+    costs as much as a batch's rows."""
+
+    def __init__(self, f: h5py.File) -> None:
+        self.f = f
+        self.handles: dict[str, h5py.h5a.AttrID] = {}
+
+    def set(self, name: str, value: int) -> None:
+        attr = self.handles.get(name)
+        if attr is None:
+            attr = self.handles[name] = h5py.h5a.open(self.f.id, name.encode())
+        attr.write(np.array(value, dtype=np.int64))
 
 
 class Columns:
@@ -83,9 +94,9 @@ class Columns:
     h5py (a dataset looked up by name, and a high-level slice write, each cost as much
     as the rows)."""
 
-    def __init__(self, f: h5py.File) -> None:
+    def __init__(self, f: h5py.File, counts: Counts) -> None:
         g = f[GROUP]
-        self.f = f
+        self.f, self.counts = f, counts
         # a log of an earlier version has no island column, and no checksums (none written)
         self.columns = [(n, g[n], h5py.h5t.py_create(g[n].dtype)) for n in COLUMNS if n in g]
         self.sums = None
@@ -96,11 +107,7 @@ class Columns:
             (r[n], h5py.h5t.py_create(r[n].dtype))
             for n in ("design", "objective", "constraints", "feasible")
         ]
-        # the marker and the columns' length, kept here: the attribute's read and the
-        # columns' lookups by name cost as much as a batch's rows
-        self.rows = int(f.attrs[MARKER])
-        self.extent = max([self.rows, *(ds.shape[0] for _, ds, _ in self.all())])
-        self.counts: dict[str, h5py.h5a.AttrID] = {}  # opened after the switch to SWMR
+        self.rows = int(f.attrs[MARKER])  # kept here: its read costs as much as the rows
 
     def all(self):
         """The bound columns, the checksums' too."""
@@ -114,7 +121,6 @@ class Columns:
         arrays = [np.ascontiguousarray(rows[name], dtype=ds.dtype) for name, ds, _ in self.columns]
         if self.sums is not None:
             arrays.append(checksums.rows_crc(arrays, n))
-        self.extent = max(self.extent, start + n)
         for (_, ds, mtype), arr in zip(columns, arrays):
             tail = ds.shape[1:]
             dsid = ds.id
@@ -124,8 +130,8 @@ class Columns:
                 fspace.select_hyperslab((start, *(0,) * len(tail)), (n, *tail))
                 dsid.write(h5py.h5s.create_simple(arr.shape), fspace, arr, mtype=mtype)
         self.f.flush()
-        self.set_count(MARKER, start + n)
-        self.set_count("analyses", analyses)
+        self.counts.set(MARKER, start + n)
+        self.counts.set("analyses", analyses)
         self.f.flush()
         self.rows = start + n
         return self.rows
@@ -142,19 +148,12 @@ class Columns:
         for (ds, mtype), v in zip(self.refined, values):
             ds.id.write(h5py.h5s.ALL, h5py.h5s.ALL, np.ascontiguousarray(v), mtype=mtype)
 
-    def set_count(self, name: str, value: int) -> None:
-        """``set_count`` through an attribute opened once (SWMR refuses to start while
-        attributes are open, so each is opened at its first write)."""
-        if name not in self.counts:
-            self.counts[name] = h5py.h5a.open(self.f.id, name.encode())
-        self.counts[name].write(np.array(value, dtype=np.int64))
-
     def trim(self) -> None:
-        """Cut the rows past the marker (``trim``): only a failed append leaves any."""
-        if self.extent != self.rows:
-            for _, ds, _ in self.all():
+        """Cut the rows past the marker (``trim``; only a failed append leaves any),
+        through the bound datasets."""
+        for _, ds, _ in self.all():
+            if ds.shape[0] != self.rows:
                 ds.id.set_extent((self.rows, *ds.shape[1:]))
-            self.extent = self.rows
 
 
 def trim(f: h5py.File) -> None:

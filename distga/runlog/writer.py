@@ -160,13 +160,14 @@ class RunWriter:
         self.timing = f["timing"]
         self.best = f["best"]
         self.migrations = f["migrations"]
-        self._refinement = refinement.Columns(f) if refinement.GROUP in f else None
+        # opened after the switch to SWMR, which refuses open attributes
+        self._counts = refinement.Counts(f)
+        self._refinement = refinement.Columns(f, self._counts) if refinement.GROUP in f else None
         self._pop_rows = [{name: Rows(g[name]) for name in PER_GENERATION} for g in self.pops]
         self._timing_rows = {name: Rows(ds) for name, ds in self.timing.items()}
         if "migration_rng_state" in f:
             self._timing_rows["migration_rng_state"] = Rows(f["migration_rng_state"])
         self._best = {name: (ds, h5py.h5t.py_create(ds.dtype)) for name, ds in self.best.items()}
-        self._marker = None  # opened after the switch to SWMR, which refuses open attributes
         self._last_rows: dict[int, dict] = {}  # island -> its last appended row's fields
         self._bind_sums()
 
@@ -310,9 +311,7 @@ class RunWriter:
         if self._sums is not None:
             self._put_sums(generations)
         self.f.flush()
-        if self._marker is None:
-            self._marker = h5py.h5a.open(self.f.id, b"generations")
-        self._marker.write(np.array(generations, dtype=np.int64))
+        self._counts.set("generations", generations)
         self.generations = generations
 
     def finish(self, generations: int | None, status: str, stop_reason: str = "") -> None:
@@ -346,10 +345,7 @@ class RunWriter:
 
     def set_analyses(self, analyses: int) -> None:
         """The root attribute ``analyses``: the run's analyses over every phase."""
-        if self._refinement is not None:
-            self._refinement.set_count("analyses", analyses)
-        else:
-            refinement.set_count(self.f, "analyses", analyses)
+        self._counts.set("analyses", analyses)
 
     def check_in_place(self) -> None:
         """Raise unless the log's path still names this file (not deleted, not replaced
@@ -394,7 +390,7 @@ class RunWriter:
                 if self._refinement is not None:
                     self._refinement.trim()
             finally:
-                self._marker = None
+                self._counts.handles.clear()
                 self.f.close()
                 self._lock.release()
             self.check_in_place()
